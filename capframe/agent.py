@@ -1,0 +1,193 @@
+"""The paper's agents on top of any :class:`Learner` and a :class:`Session`.
+
+* ``rl``: Q-learning alone, epsilon-greedy over all actions.
+* ``rlc``: plus capability estimation; the learner acts, explores and bootstraps only among
+  the enabled actions.
+* ``rlc-kexp``: plus capability-guided exploration (paper Alg. 2): an exploratory step takes,
+  with probability ``k(n) = k * max(0, 1 - n / k_decay)``, the pre-trained greedy action
+  ``argmax q*(s, . | c_hat)`` for the current estimate ``c_hat`` (each capability present iff
+  its marginal >= d), among enabled actions, ``n`` counting the advice taken so far; otherwise a
+  random enabled action. Neither kind of exploratory action is evidence.
+
+All three start from the same value function, taken from the policy bank (``init``).
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+
+import attrs
+
+from capframe.bank import PolicyBank
+from capframe.interfaces import Learner, Task
+from capframe.session import Session
+
+AGENTS = ("rl", "rlc", "rlc-kexp")
+INITS = ("random", "all-capable")
+
+
+def _unit(instance, attribute, value):
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{attribute.name} must lie in [0, 1], got {value!r}")
+
+
+def _open_unit(instance, attribute, value):
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"{attribute.name} must lie strictly between 0 and 1, got {value!r}")
+
+
+def _non_negative(instance, attribute, value):
+    if value < 0:
+        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
+
+
+def _positive(instance, attribute, value):
+    if value < 1:
+        raise ValueError(f"{attribute.name} must be >= 1, got {value!r}")
+
+
+@attrs.frozen
+class AgentParams:
+    """Online learning and estimation (paper §VI-B; defaults: navigation, Fig. 2b)."""
+
+    epsilon: float = attrs.field(default=0.4, validator=_unit)
+    """Exploration rate of epsilon-greedy."""
+    epsilon_final: float = attrs.field(default=-1.0)
+    """If in [0, 1]: epsilon decays linearly to this over ``epsilon_decay_episodes``; the
+    default (-1) keeps epsilon constant, as in the paper."""
+    epsilon_decay_episodes: int = attrs.field(default=0, validator=_non_negative)
+    """Episodes over which epsilon decays (with ``epsilon_final``)."""
+    k: float = attrs.field(default=0.75, validator=_unit)
+    """Initial probability of taking the pre-trained advice when exploring (Alg. 2)."""
+    k_decay: int = attrs.field(default=2000, validator=_positive)
+    """Advice steps over which k decays linearly to 0 (Alg. 2's d(n))."""
+    prior: float = attrs.field(default=0.8, validator=_open_unit)
+    """Prior probability of each capability, independently."""
+    threshold: float = attrs.field(default=0.5, validator=_unit)
+    """d: an action is enabled when all its capabilities have marginal >= d."""
+    batch_length: int = attrs.field(default=10, validator=_positive)
+    """l: evidence pairs per posterior update."""
+
+    def epsilon_at(self, episode: int) -> float:
+        if 0.0 <= self.epsilon_final <= 1.0 and self.epsilon_decay_episodes > 0:
+            f = min(1.0, episode / self.epsilon_decay_episodes)
+            return self.epsilon + f * (self.epsilon_final - self.epsilon)
+        return self.epsilon
+
+
+@attrs.define(eq=False)
+class OnlineResult:
+    returns: list[float]
+    """Undiscounted return per episode."""
+    estimates: list[tuple[int, tuple[float, ...]]]
+    """``(evidence pairs used, marginals)`` at the start and after each update."""
+    steps: int = 0
+
+
+def run_online(task: Task, learner: Learner, session: Session | None, bank: PolicyBank | None,
+               params: AgentParams, episodes: int, rng: random.Random, *, guided: bool = False,
+               record_every: int = 1, on_episode: Callable[[int, float], None] | None = None
+               ) -> OnlineResult:
+    """Run ``episodes`` episodes of online learning. ``session=None`` is the ``rl`` agent."""
+    n_actions = task.action_space.n
+    all_actions = list(range(n_actions))
+    enabled = session.enabled_actions if session is not None else all_actions
+    estimates = []
+    if session is not None:
+        estimates.append((0, tuple(float(m) for m in session.marginals)))
+    returns = []
+    advice = 0
+    updates = 0
+    total_steps = 0
+    k0, k_decay = params.k, params.k_decay
+    rand = rng.random
+    greedy = learner.greedy_action
+    update = learner.update
+    step = task.step_index
+    for ep in range(episodes):
+        eps = params.epsilon_at(ep)
+        s = task.reset_index()
+        g = 0.0
+        while True:
+            if rand() < eps:
+                explore = True
+                kk = k0 * (1.0 - advice / k_decay) if advice < k_decay else 0.0
+                if guided and kk > 0.0 and rand() < kk:
+                    a = bank.greedy_action(session.estimate, s, enabled)
+                    advice += 1
+                else:
+                    a = enabled[int(rand() * len(enabled))]
+            else:
+                explore = False
+                a = greedy(s, enabled)
+            s2, r, terminated, truncated = step(a)
+            g += r
+            total_steps += 1
+            if session is not None and not explore:
+                if session.observe(s, a, False, enabled):
+                    enabled = session.enabled_actions
+                    updates += 1
+                    if updates % record_every == 0:
+                        estimates.append((session.n_evidence,
+                                          tuple(float(m) for m in session.marginals)))
+            update(s, a, r, s2, terminated, truncated,
+                   None if session is None else enabled)
+            if terminated or truncated:
+                break
+            s = s2
+        returns.append(g)
+        if on_episode is not None:
+            on_episode(ep, g)
+    return OnlineResult(returns, estimates, total_steps)
+
+
+@attrs.frozen
+class PretrainParams:
+    """Pre-training in simulation (paper §V-B): epsilon-greedy Q-learning with a known person."""
+
+    episodes: int = attrs.field(default=3000, validator=_positive)
+    """Episodes per capability combination."""
+    random_episodes: int = attrs.field(default=0, validator=_non_negative)
+    """Episodes of the random-capability policy (0: ``episodes`` x number of combinations)."""
+    epsilon_start: float = attrs.field(default=1.0, validator=_unit)
+    """Exploration at the first pre-training episode."""
+    epsilon_end: float = attrs.field(default=0.1, validator=_unit)
+    """Exploration at the last, reached linearly."""
+    bank: str = ""
+    """Path of a saved bank to load instead of pre-training (``capframe pretrain`` writes it)."""
+
+
+def pretrain_policy(task: Task, learner: Learner, params: PretrainParams, episodes: int,
+                    rng: random.Random) -> Learner:
+    """Epsilon-greedy Q-learning with linearly decaying epsilon; returns the learner."""
+    n = task.action_space.n
+    e0, e1 = params.epsilon_start, params.epsilon_end
+    rand = rng.random
+    greedy, update, step = learner.greedy_action, learner.update, task.step_index
+    for ep in range(episodes):
+        eps = e0 + (e1 - e0) * (ep / max(1, episodes - 1))
+        s = task.reset_index()
+        while True:
+            a = int(rand() * n) if rand() < eps else greedy(s)
+            s2, r, terminated, truncated = step(a)
+            update(s, a, r, s2, terminated, truncated)
+            if terminated or truncated:
+                break
+            s = s2
+    return learner
+
+
+def greedy_return(task: Task, learner: Learner, episodes: int, seed: int,
+                  enabled=None) -> float:
+    """Mean undiscounted return of the greedy policy (evaluation, no learning)."""
+    total = 0.0
+    task.reset_index(seed=seed)
+    for ep in range(episodes):
+        s = task.reset_index() if ep else task.reset_index(seed=seed)
+        while True:
+            s, r, terminated, truncated = task.step_index(learner.greedy_action(s, enabled))
+            total += r
+            if terminated or truncated:
+                break
+    return total / episodes

@@ -1,0 +1,104 @@
+"""The policy bank: one pre-trained learner per capability combination, plus one trained
+over uniformly random combinations (paper §V-B, §V-C)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capframe.capabilities import CapabilitySpace
+from capframe.checkpoint import load_arrays, save_arrays
+from capframe.errors import CheckpointError
+from capframe.interfaces import Learner
+
+
+class PolicyBank:
+    """``policies[i]`` was trained with a simulated person who has exactly combination ``i``;
+    ``random_policy`` with a fresh random combination each episode."""
+
+    def __init__(self, space: CapabilitySpace, action_names: Sequence[str],
+                 policies: Sequence[Learner], random_policy: Learner,
+                 meta: dict[str, Any] | None = None):
+        if len(policies) != space.n_combinations:
+            raise ValueError(f"{len(policies)} policies for {space.n_combinations} combinations")
+        self.space = space
+        self.action_names = tuple(action_names)
+        self.policies = list(policies)
+        self.random_policy = random_policy
+        self.meta = dict(meta or {})
+        self._stacked: np.ndarray | None = None
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def tabular(self) -> np.ndarray | None:
+        """``(2**k, n_states, n_actions)`` stacked Q-tables when every policy is tabular
+        (has ``.table``), else ``None``. Lets evidence sources precompute per state."""
+        if self._stacked is None and all(hasattr(p, "table") for p in self.policies):
+            self._stacked = np.stack([p.table for p in self.policies])
+            self._stacked.flags.writeable = False
+        return self._stacked
+
+    def values(self, observations: Sequence) -> np.ndarray:
+        """``(2**k, len(observations), n_actions)`` pre-trained action values."""
+        table = self.tabular
+        if table is not None:
+            return table[:, np.asarray(observations, dtype=np.intp)]
+        return np.stack([p.batch_action_values(observations) for p in self.policies])
+
+    def greedy_action(self, combination: int, observation, enabled=None) -> int:
+        """``argmax_a q*(s, a | c)`` among enabled actions (paper Alg. 2, line 6)."""
+        return self.policies[combination].greedy_action(observation, enabled)
+
+    def initial_policy(self, init: str) -> Learner:
+        """A fresh copy of the policy that initialises online learning: ``"random"`` (paper
+        Fig. 2b) or ``"all-capable"`` (Fig. 2a), or a combination name."""
+        if init == "random":
+            return self.random_policy.copy()
+        if init == "all-capable":
+            return self.policies[self.space.n_combinations - 1].copy()
+        return self.policies[self.space.combination_index(init)].copy()
+
+    # -- files --------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        arrays = {}
+        for i, p in enumerate(self.policies):
+            for k, v in p.state_dict().items():
+                arrays[f"combination{i}.{k}"] = v
+        for k, v in self.random_policy.state_dict().items():
+            arrays[f"random.{k}"] = v
+        meta = dict(self.meta)
+        meta.update(capabilities=list(self.space.names), actions=list(self.action_names),
+                    learner=type(self.random_policy).__name__)
+        return save_arrays(path, arrays, meta)
+
+    @classmethod
+    def load(cls, path: str | Path, space: CapabilitySpace, action_names: Sequence[str],
+             make_learner: Callable[[], Learner], expected_meta: dict[str, Any] | None = None
+             ) -> "PolicyBank":
+        """Load a bank, refusing one made for another task, capability set or learner."""
+        learner = make_learner()
+        expected = {"capabilities": list(space.names), "actions": list(action_names),
+                    "learner": type(learner).__name__}
+        expected.update(expected_meta or {})
+        arrays, meta = load_arrays(path, expected_meta=expected)
+
+        def part(prefix: str) -> dict[str, np.ndarray]:
+            got = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+            if not got:
+                raise CheckpointError(f"{path}: no arrays for {prefix.rstrip('.')}")
+            return got
+
+        policies = []
+        for i in range(space.n_combinations):
+            p = make_learner()
+            p.load_state_dict(part(f"combination{i}."))
+            policies.append(p)
+        rp = make_learner()
+        rp.load_state_dict(part("random."))
+        return cls(space, action_names, policies, rp, meta)

@@ -1,0 +1,168 @@
+"""``capframe`` command line: plugins | pretrain | run | plot | check."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from capframe.errors import CapframeError, ConfigError, UnknownComponentError
+
+EXIT_USAGE = 2
+
+
+def _fail(exc: Exception) -> None:
+    click.echo(f"error: {exc}", err=True)
+    sys.exit(EXIT_USAGE if isinstance(exc, (ConfigError, UnknownComponentError)) else 1)
+
+
+@click.group()
+@click.version_option(package_name="capframe")
+def main() -> None:
+    """Estimate a person's capabilities online through reinforcement learning."""
+
+
+@main.command()
+def plugins() -> None:
+    """List every discovered component by kind, with its distribution and version."""
+    from capframe.plugins import get_registry
+    from capframe.registry import KINDS
+
+    try:
+        reg = get_registry()
+    except CapframeError as exc:
+        _fail(exc)
+    for kind in KINDS:
+        click.echo(f"{kind}:")
+        for spec in reg.all(kind):
+            extra = f" [gymnasium: {spec.gym_id}]" if spec.gym_id else ""
+            click.echo(f"  {spec.name:<14} {spec.description}{extra}")
+            click.echo(f"  {'':<14} from {spec.provider}")
+    for provider, cause in reg.broken:
+        click.echo(f"broken plugin: {provider}: {cause}", err=True)
+
+
+def _load(config: str, overrides: tuple[str, ...]):
+    from capframe.config import load_config
+
+    parsed = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. experiment.trials=3")
+        key, value = item.split("=", 1)
+        import tomllib
+
+        try:
+            parsed[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed[key] = value
+    return load_config(config, overrides=parsed)
+
+
+@main.command()
+@click.argument("config", type=click.Path(dir_okay=False))
+@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
+              help="Bank file to write (default: bank.npz beside the config's name).")
+@click.option("--workers", type=int, default=None, help="Worker processes.")
+@click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
+def pretrain(config: str, out: str | None, workers: int | None, overrides) -> None:
+    """Pre-train the policy bank of CONFIG and save it (.npz + JSON manifest)."""
+    import time
+
+    from capframe.experiment import pretrain as do_pretrain
+
+    try:
+        cfg = _load(config, overrides)
+        t0 = time.perf_counter()
+        bank = do_pretrain(cfg, workers)
+        path = Path(out or Path(config).with_suffix(".bank.npz").name)
+        bank.save(path)
+    except CapframeError as exc:
+        _fail(exc)
+    click.echo(f"saved {path} and {path.name}.json ({time.perf_counter() - t0:.1f} s)")
+
+
+@main.command()
+@click.argument("config", type=click.Path(dir_okay=False))
+@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Output folder.")
+@click.option("--workers", type=int, default=None, help="Worker processes (default: config).")
+@click.option("--resume", is_flag=True, help="Finish an interrupted run in --out.")
+@click.option("--bank", type=click.Path(dir_okay=False), default=None,
+              help="Use this pre-trained bank instead of pre-training.")
+@click.option("--no-plots", is_flag=True, help="Skip the PNG plots.")
+@click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
+def run(config, out, workers, resume, bank, no_plots, overrides) -> None:
+    """Run the experiment of CONFIG: trials x combinations x agents."""
+    from capframe.experiment import run_experiment
+
+    try:
+        cfg = _load(config, overrides)
+        summary = run_experiment(cfg, out, workers=workers, resume=resume, bank_path=bank,
+                                 plots=not no_plots, log=lambda m: click.echo(m, err=True))
+    except CapframeError as exc:
+        _fail(exc)
+    click.echo(format_summary(summary))
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"{'agent':<9} {'early return':>16} {'all episodes':>16} {'last 10%':>16}"
+             f"  absent<d  present>=d"]
+    for agent, s in summary["agents"].items():
+        def f(key):
+            m, h = s[key]
+            return f"{m:8.2f} ± {h:5.2f}"
+        e = s.get("estimates")
+        est = (f"  {e['final_correct_absent']:8.2f}  {e['final_correct_present']:10.2f}"
+               if e and e["final_correct_absent"] is not None else "")
+        lines.append(f"{agent:<9} {f('early_mean'):>16} {f('all_mean'):>16} "
+                     f"{f('last_mean'):>16}{est}")
+    if "wall_time_s" in summary:
+        w = summary["wall_time_s"]
+        lines.append(f"wall time {w['total']} s (pre-training {w['pretrain']} s, "
+                     f"online {w['online']} s, {w['workers']} workers)")
+    return "\n".join(lines)
+
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False, exists=True))
+def plot(out) -> None:
+    """Re-draw the plots of a finished run in OUT."""
+    import json
+
+    from capframe.config import config_from_mapping
+    from capframe.experiment import make_task
+    from capframe.plotting import plot_all
+
+    try:
+        manifest = json.loads((Path(out) / "manifest.json").read_text())
+        cfg = config_from_mapping(manifest["config"])
+        for p in plot_all(Path(out), cfg, make_task(cfg).capability_space):
+            click.echo(str(p))
+    except (OSError, KeyError, ValueError, CapframeError) as exc:
+        _fail(exc)
+
+
+@main.command()
+@click.argument("kind", type=click.Choice(["task"]))
+@click.argument("name")
+def check(kind, name) -> None:
+    """Run the conformance checks on a registered component (tasks for now)."""
+    from capframe.plugins import get_registry
+    from capframe.testing import check_task
+
+    try:
+        spec = get_registry().get(kind, name)
+        report = check_task(spec)
+    except CapframeError as exc:
+        _fail(exc)
+    except AssertionError as exc:
+        click.echo(f"FAILED: {exc}", err=True)
+        sys.exit(1)
+    for line in report:
+        click.echo(f"ok  {line}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

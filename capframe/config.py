@@ -1,0 +1,207 @@
+"""TOML -> a frozen, validated :class:`ExperimentConfig`. Components are chosen by registered
+name only (never by import path). Every problem is collected and reported at once, with the
+file and the dotted path of each bad key."""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import attrs
+
+from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
+from capframe.errors import ConfigError, UnknownComponentError
+from capframe.registry import ComponentSpec, Registry, attrs_problems, parse_attrs
+
+
+def _positive(instance, attribute, value):
+    if value < 1:
+        raise ValueError(f"{attribute.name} must be >= 1, got {value!r}")
+
+
+def _non_negative(instance, attribute, value):
+    if value < 0:
+        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
+
+
+def _agents(instance, attribute, value):
+    bad = [a for a in value if a not in AGENTS]
+    if bad or not value:
+        raise ValueError(f"agents {bad or value!r} invalid; choose from {list(AGENTS)}")
+
+
+def _init(instance, attribute, value):
+    if value not in INITS:
+        raise ValueError(f"init must be one of {list(INITS)}, got {value!r}")
+
+
+@attrs.frozen
+class ExperimentParams:
+    """The experiment grid: trials x combinations x agents (paper §VI-B)."""
+
+    trials: int = attrs.field(default=30, validator=_positive)
+    """Independent trials per combination and agent."""
+    episodes: int = attrs.field(default=1000, validator=_positive)
+    """Online episodes per trial."""
+    agents: tuple[str, ...] = attrs.field(default=AGENTS, converter=tuple, validator=_agents)
+    """Which of rl, rlc, rlc-kexp to run."""
+    combinations: tuple[str, ...] = attrs.field(default=(), converter=tuple)
+    """The persons' combinations (names like ``fast+open``/``none``); empty: all ``2**k``."""
+    init: str = attrs.field(default="random", validator=_init)
+    """Initial value function: ``random`` (paper Fig. 2b) or ``all-capable`` (Fig. 2a)."""
+    workers: int = attrs.field(default=0, validator=_non_negative)
+    """Worker processes (0: one per CPU). Results do not depend on it."""
+    early_episodes: int = attrs.field(default=100, validator=_positive)
+    """Episodes counted as "early" in the summary table."""
+    plot_combinations: tuple[str, ...] = attrs.field(default=(), converter=tuple)
+    """Combinations whose marginals are plotted over steps (paper Fig. 5); empty: all
+    combinations with an absent capability."""
+    record_every: int = attrs.field(default=1, validator=_positive)
+    """Write the marginals after every this many posterior updates."""
+
+
+@attrs.frozen
+class Component:
+    name: str
+    spec: ComponentSpec
+    params: Any
+
+
+@attrs.frozen
+class ExperimentConfig:
+    seed: int
+    experiment: ExperimentParams
+    agent: AgentParams
+    pretrain: PretrainParams
+    task: Component
+    learner: Component
+    capability_model: Component
+    evidence: tuple[Component, ...]
+    source: str = ""
+    raw: dict = attrs.field(factory=dict)
+    """The TOML as read (for the manifest)."""
+
+
+TOP_KEYS = ("seed", "experiment", "agent", "pretrain", "task", "learner", "capability_model",
+            "evidence")
+
+
+def _component(registry: Registry, kind: str, table: Any, path: str, default: str | None,
+               problems: list[str]) -> Component | None:
+    if table is None:
+        table = {} if default else None
+    if table is None:
+        problems.append(f"{path}: missing; add a [{path}] table with name = ... ")
+        return None
+    if not isinstance(table, Mapping):
+        problems.append(f"{path}: expected a table, got {type(table).__name__}")
+        return None
+    table = dict(table)
+    name = table.pop("name", default)
+    if not isinstance(name, str):
+        problems.append(f"{path}.name: expected a registered {kind} name (a string), "
+                        f"got {name!r}; registered: {', '.join(registry.names(kind))}")
+        return None
+    try:
+        spec = registry.get(kind, name)
+    except UnknownComponentError as exc:
+        problems.append(f"{path}.name: {exc}")
+        return None
+    sub = attrs_problems(spec.params, table, path)
+    if sub:
+        problems.extend(sub)
+        return None
+    try:
+        params = parse_attrs(spec.params, table, path)
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        return None
+    return Component(name, spec, params)
+
+
+def _section(cls, data: Mapping, key: str, problems: list[str]):
+    table = data.get(key, {})
+    sub = attrs_problems(cls, table, key)
+    if sub:
+        problems.extend(sub)
+        return None
+    try:
+        return parse_attrs(cls, table, key)
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        return None
+
+
+def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = None,
+                        source: str = "") -> ExperimentConfig:
+    """Validate a parsed TOML document; raise :class:`ConfigError` with every problem."""
+    if registry is None:
+        from capframe.plugins import get_registry
+
+        registry = get_registry()
+    problems: list[str] = []
+    for key in data:
+        if key not in TOP_KEYS:
+            import difflib
+
+            close = difflib.get_close_matches(key, TOP_KEYS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            problems.append(f"{key}: unknown key; valid top-level keys: {', '.join(TOP_KEYS)}"
+                            f"{hint}")
+    seed = data.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        problems.append(f"seed: expected a non-negative integer, got {seed!r}")
+    experiment = _section(ExperimentParams, data, "experiment", problems)
+    agent = _section(AgentParams, data, "agent", problems)
+    pretrain = _section(PretrainParams, data, "pretrain", problems)
+    task = _component(registry, "task", data.get("task"), "task", None, problems)
+    learner = _component(registry, "learner", data.get("learner"), "learner", "tabular-q",
+                         problems)
+    model = _component(registry, "capability-model", data.get("capability_model"),
+                       "capability_model", "joint", problems)
+    ev_tables = data.get("evidence", [{"name": "policy"}])
+    evidence = []
+    if not isinstance(ev_tables, list):
+        problems.append("evidence: expected an array of tables ([[evidence]] name = ...)")
+        ev_tables = []
+    for i, t in enumerate(ev_tables):
+        c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
+        if c is not None:
+            evidence.append(c)
+    if task is not None and experiment is not None:
+        space_names = task.spec.factory(task.params).capability_space
+        for field in ("combinations", "plot_combinations"):
+            for c in getattr(experiment, field):
+                try:
+                    space_names.combination_index(c)
+                except ConfigError:
+                    problems.append(
+                        f"experiment.{field}: unknown combination {c!r}; valid: "
+                        f"{', '.join(space_names.combination_names)}")
+    if problems:
+        raise ConfigError(problems, source=source or None)
+    return ExperimentConfig(seed=seed, experiment=experiment, agent=agent, pretrain=pretrain,
+                            task=task, learner=learner, capability_model=model,
+                            evidence=tuple(evidence), source=source, raw=dict(data))
+
+
+def load_config(path: str | Path, registry: Registry | None = None,
+                overrides: Mapping[str, Any] | None = None) -> ExperimentConfig:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config: {exc}", source=str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", source=str(path)) from None
+    for dotted, value in (overrides or {}).items():
+        *parents, last = dotted.split(".")
+        node = data
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    return config_from_mapping(data, registry, source=str(path))

@@ -1,0 +1,40 @@
+"""The exceptions capframe raises. Every user-facing failure is a :class:`CapframeError`."""
+
+from __future__ import annotations
+
+
+class CapframeError(Exception):
+    """Base class of every error capframe raises on purpose."""
+
+
+class ConfigError(CapframeError, ValueError):
+    """A configuration is invalid. ``problems`` lists every problem found, not just the first."""
+
+    def __init__(self, problems: list[str] | str, source: str | None = None):
+        if isinstance(problems, str):
+            problems = [problems]
+        self.problems = list(problems)
+        self.source = source
+        where = f"{source}: " if source else ""
+        if len(self.problems) == 1:
+            msg = f"{where}{self.problems[0]}"
+        else:
+            lines = "\n".join(f"  - {p}" for p in self.problems)
+            msg = f"{where}{len(self.problems)} problems:\n{lines}"
+        super().__init__(msg)
+
+
+class PluginError(CapframeError):
+    """A plugin failed to load, registered something malformed, or claimed a taken name."""
+
+
+class UnknownComponentError(CapframeError, LookupError):
+    """A component name that no plugin registered."""
+
+
+class CheckpointError(CapframeError):
+    """A saved file is missing, corrupt, altered, or made for another task or shape."""
+
+
+class EvidenceError(CapframeError, ValueError):
+    """Evidence that cannot be used: NaN, +inf, wrong shape, or ruling out every combination."""

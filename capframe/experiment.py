@@ -1,0 +1,318 @@
+"""Experiments: pre-training, then trials x combinations x agents, in parallel processes.
+
+Every job (one trial of one combination, all agents) derives its random streams from the
+root seed and its own indices (:mod:`capframe.seeding`), so results are identical for any
+number of workers. Each finished job is written atomically to ``DIR/parts/``; ``resume``
+skips the jobs already there, so an interrupted run loses no finished trial.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import attrs
+import numpy as np
+
+from capframe import seeding
+from capframe.agent import AGENTS, pretrain_policy, run_online
+from capframe.bank import PolicyBank
+from capframe.checkpoint import atomic_write_bytes
+from capframe.config import ExperimentConfig
+from capframe.errors import CheckpointError, ConfigError
+from capframe.session import Session
+
+RETURNS_HEADER = ("agent", "trial", "combination", "episode", "return")
+ESTIMATES_HEADER = ("agent", "trial", "combination", "step", "capability", "probability")
+
+
+# ------------------------------------------------------------------------------------------
+# building components
+# ------------------------------------------------------------------------------------------
+
+
+def make_task(cfg: ExperimentConfig, capabilities=None):
+    return cfg.task.spec.factory(cfg.task.params, capabilities=capabilities)
+
+
+def make_learner(cfg: ExperimentConfig, task):
+    return cfg.learner.spec.factory(cfg.learner.params, task=task)
+
+
+def combinations(cfg: ExperimentConfig, space) -> list[int]:
+    names = cfg.experiment.combinations
+    if not names:
+        return list(range(space.n_combinations))
+    return [space.combination_index(n) for n in names]
+
+
+def bank_meta(cfg: ExperimentConfig) -> dict[str, Any]:
+    return {"task": cfg.task.name, "task_params": attrs.asdict(cfg.task.params),
+            "learner_name": cfg.learner.name}
+
+
+# ------------------------------------------------------------------------------------------
+# pre-training
+# ------------------------------------------------------------------------------------------
+
+
+def _pretrain_job(args):
+    cfg, combo, episodes = args
+    task = make_task(cfg, capabilities=combo)
+    slot = cfg.task.spec.factory(cfg.task.params).capability_space.n_combinations if combo is None else combo
+    task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, slot, 0))
+    learner = make_learner(cfg, task)
+    rng = seeding.python_rng(cfg.seed, seeding.PRETRAIN, slot, 1)
+    pretrain_policy(task, learner, cfg.pretrain, episodes, rng)
+    return combo, learner.state_dict()
+
+
+def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
+    """One policy per combination plus the random-capability one (paper §V-B)."""
+    probe = make_task(cfg)
+    space = probe.capability_space
+    n = space.n_combinations
+    p = cfg.pretrain
+    rand_eps = p.random_episodes or p.episodes * n
+    jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
+    jobs.sort(key=lambda j: -j[2])  # longest first
+    results = dict(_map(_pretrain_job, jobs, workers))
+
+    def learner_from(state):
+        lr = make_learner(cfg, probe)
+        lr.load_state_dict(state)
+        return lr
+
+    policies = [learner_from(results[c]) for c in range(n)]
+    meta = bank_meta(cfg)
+    meta.update(pretrain=attrs.asdict(p), seed=cfg.seed)
+    return PolicyBank(space, probe.action_names, policies, learner_from(results[None]), meta)
+
+
+def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
+    probe = make_task(cfg)
+    return PolicyBank.load(path, probe.capability_space, probe.action_names,
+                           lambda: make_learner(cfg, probe), expected_meta=bank_meta(cfg))
+
+
+# ------------------------------------------------------------------------------------------
+# online trials
+# ------------------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg, bank_path):
+    _WORKER["cfg"] = cfg
+    _WORKER["bank"] = load_bank(cfg, bank_path)
+
+
+def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int
+            ) -> tuple[list[tuple], list[tuple]]:
+    """All agents on one trial of one combination. Returns (returns rows, estimate rows)."""
+    space = bank.space
+    cname = space.combination_name(combo)
+    returns_rows, estimate_rows = [], []
+    for agent in cfg.experiment.agents:
+        agent_idx = AGENTS.index(agent)
+        task = make_task(cfg, capabilities=combo)
+        # the same person and world stream for every agent (common random numbers)
+        task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.ENVIRONMENT, trial, combo))
+        learner = bank.initial_policy(cfg.experiment.init)
+        rng = seeding.python_rng(cfg.seed, seeding.AGENT, trial, combo, agent_idx)
+        session = None
+        if agent != "rl":
+            a = cfg.agent
+            log_prior = space.independent_log_prior(a.prior)
+            model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space,
+                                                      log_prior=log_prior)
+            sources = [c.spec.factory(c.params) for c in cfg.evidence]
+            session = Session.from_task(task, model, sources, bank=bank, threshold=a.threshold,
+                                        batch_length=a.batch_length)
+        res = run_online(task, learner, session, bank, cfg.agent, cfg.experiment.episodes, rng,
+                         guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every)
+        returns_rows.extend((agent, trial, cname, ep, g) for ep, g in enumerate(res.returns))
+        for step, marg in res.estimates:
+            for name, m in zip(space.names, marg):
+                estimate_rows.append((agent, trial, cname, step, name, m))
+    return returns_rows, estimate_rows
+
+
+def _trial_job(args):
+    trial, combo, part = args
+    rows = run_job(_WORKER["cfg"], _WORKER["bank"], trial, combo)
+    _write_part(part, rows)
+    return trial, combo
+
+
+def _csv_bytes(header, rows) -> bytes:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([repr(x) if isinstance(x, float) else x for x in r])
+    return buf.getvalue().encode()
+
+
+def _write_part(part: Path, rows) -> None:
+    ret, est = rows
+    # estimates first, returns last: the returns file marks the part complete
+    atomic_write_bytes(part.with_suffix(".estimates.csv"), _csv_bytes(ESTIMATES_HEADER, est))
+    atomic_write_bytes(part.with_suffix(".returns.csv"), _csv_bytes(RETURNS_HEADER, ret))
+
+
+def _map(fn, jobs, workers):
+    workers = workers or os.cpu_count() or 1
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
+        return list(ex.map(fn, jobs))
+
+
+def config_digest(cfg: ExperimentConfig) -> str:
+    return hashlib.sha256(json.dumps(cfg.raw, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = None,
+                   resume: bool = False, bank_path: str | Path | None = None,
+                   plots: bool = True, log=print) -> dict[str, Any]:
+    """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots."""
+    out = Path(out)
+    t_start = time.perf_counter()
+    workers = workers if workers is not None else (cfg.experiment.workers or os.cpu_count() or 1)
+    digest = config_digest(cfg)
+    state_file = out / "parts" / "config.sha256"
+    if resume:
+        if not state_file.is_file():
+            raise ConfigError(f"--resume: {out} holds no interrupted run (no {state_file})")
+        if state_file.read_text().strip() != digest:
+            raise ConfigError(f"--resume: {out} was started with a different config or seed; "
+                              "use another --out or drop --resume")
+    elif (out / "parts").exists() and any((out / "parts").iterdir()):
+        raise ConfigError(f"{out} already holds a run; pass --resume to finish it or choose "
+                          "another --out")
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(state_file, digest.encode())
+
+    # -- the policy bank ---------------------------------------------------------------
+    t0 = time.perf_counter()
+    bank_file = Path(bank_path or cfg.pretrain.bank or out / "bank.npz")
+    if bank_path or cfg.pretrain.bank or (resume and bank_file.exists()):
+        bank = load_bank(cfg, bank_file)
+        log(f"loaded policy bank {bank_file}")
+    else:
+        bank = pretrain(cfg, workers)
+        bank.save(bank_file)
+        log(f"pre-trained {bank.space.n_combinations + 1} policies in "
+            f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
+    t_pretrain = time.perf_counter() - t0
+
+    # -- online trials -----------------------------------------------------------------
+    t1 = time.perf_counter()
+    combos = combinations(cfg, bank.space)
+    jobs = []
+    for trial in range(cfg.experiment.trials):
+        for combo in combos:
+            part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
+            if resume and part.with_suffix(".returns.csv").is_file():
+                continue
+            jobs.append((trial, combo, part))
+    n_total = cfg.experiment.trials * len(combos)
+    log(f"running {len(jobs)} of {n_total} jobs ({len(cfg.experiment.agents)} agents each) "
+        f"on {workers} worker(s)")
+    if workers <= 1 or len(jobs) <= 1:
+        _init_worker(cfg, bank_file)
+        for j in jobs:
+            _trial_job(j)
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_init_worker,
+                                 initargs=(cfg, bank_file)) as ex:
+            for _ in ex.map(_trial_job, jobs, chunksize=1):
+                pass
+    t_online = time.perf_counter() - t1
+
+    # -- merge, in a fixed order -------------------------------------------------------
+    returns_rows, estimate_rows = [], []
+    for trial in range(cfg.experiment.trials):
+        for combo in combos:
+            part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
+            returns_rows.extend(_read_csv(part.with_suffix(".returns.csv")))
+            estimate_rows.extend(_read_csv(part.with_suffix(".estimates.csv")))
+    order = {a: i for i, a in enumerate(AGENTS)}
+    returns_rows.sort(key=lambda r: (order[r[0]], int(r[1]), r[2], int(r[3])))
+    estimate_rows.sort(key=lambda r: (order[r[0]], int(r[1]), r[2], int(r[3])))
+    atomic_write_bytes(out / "returns.csv", _csv_bytes(RETURNS_HEADER, returns_rows))
+    atomic_write_bytes(out / "estimates.csv", _csv_bytes(ESTIMATES_HEADER, estimate_rows))
+
+    from capframe.results import summarise
+
+    summary = summarise(out, cfg, bank.space)
+    wall = time.perf_counter() - t_start
+    summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
+                              "online": round(t_online, 2), "workers": workers}
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    atomic_write_bytes(out / "manifest.json", json.dumps(
+        manifest(cfg, bank, workers, digest), indent=2, default=str).encode())
+    if plots:
+        from capframe.plotting import plot_all
+
+        plot_all(out, cfg, bank.space)
+    log(f"done in {wall:.1f} s (pre-training {t_pretrain:.1f} s, online {t_online:.1f} s)")
+    return summary
+
+
+def _read_csv(path: Path) -> list[list[str]]:
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as exc:
+        raise CheckpointError(f"cannot read finished trial {path}: {exc}") from None
+    return rows[1:]
+
+
+def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str) -> dict:
+    from importlib import metadata
+
+    from capframe.plugins import get_registry
+
+    versions = {}
+    for dist in ("capframe", "numpy", "gymnasium", "pluggy", "attrs", "matplotlib"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = None
+    reg = get_registry()
+    return {
+        "config": cfg.raw,
+        "config_file": cfg.source,
+        "config_sha256": digest,
+        "seed": cfg.seed,
+        "seeding": "numpy SeedSequence(root, spawn_key=(purpose, trial, combination[, agent]))",
+        "python": sys.version,
+        "platform": platform.platform(),
+        "versions": versions,
+        "workers": workers,
+        "components": {
+            "task": cfg.task.spec.provider, "learner": cfg.learner.spec.provider,
+            "capability_model": cfg.capability_model.spec.provider,
+            "evidence": [c.spec.provider for c in cfg.evidence],
+        },
+        "plugins": [{"kind": s.kind, "name": s.name, "provider": s.provider}
+                    for s in reg.all()],
+        "bank": bank.meta,
+        "resolved": {
+            "experiment": attrs.asdict(cfg.experiment), "agent": attrs.asdict(cfg.agent),
+            "pretrain": attrs.asdict(cfg.pretrain),
+            "task": attrs.asdict(cfg.task.params), "learner": attrs.asdict(cfg.learner.params),
+            "evidence": [{"name": c.name, **attrs.asdict(c.params)} for c in cfg.evidence],
+        },
+    }

@@ -1,0 +1,58 @@
+"""The :class:`EvidenceSource` interface and the batch it scores."""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import attrs
+import numpy as np
+
+
+@attrs.frozen(eq=False)
+class EvidenceBatch:
+    """``l`` non-exploratory state-action pairs (paper Alg. 1), with what was enabled."""
+
+    observations: tuple = attrs.field(converter=tuple)
+    """The states in which the actions were chosen (state indices or observations)."""
+    actions: np.ndarray = attrs.field(converter=lambda a: np.asarray(a, dtype=np.intp))
+    """The chosen actions."""
+    enabled: np.ndarray = attrs.field(converter=lambda m: np.asarray(m, dtype=bool))
+    """``(l, n_actions)`` bool: the actions enabled when each choice was made."""
+    step: int = 0
+    """Evidence pairs used before this batch (the x-axis of the paper's Fig. 5)."""
+    extras: tuple = attrs.field(default=(), converter=tuple)
+    """Per-pair extra observations a source may use (e.g. what a detector sees)."""
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@attrs.frozen
+class EvidenceContext:
+    """What a source is bound to before scoring: the task's spaces and the policy bank."""
+
+    capability_space: Any
+    """The :class:`~capframe.capabilities.CapabilitySpace`."""
+    n_actions: int
+    bank: Any = None
+    """The :class:`~capframe.bank.PolicyBank`, when one exists."""
+    task: Any = None
+
+
+class EvidenceSource(abc.ABC):
+    """Returns ``L[i] = log P(evidence | combination i)`` up to an additive constant.
+
+    Sources add up in log space; a source never normalises across sources. Values must be
+    finite or ``-inf`` (ruled out); NaN and ``+inf`` are refused by the session.
+    """
+
+    name: str = "evidence"
+
+    def bind(self, context: EvidenceContext) -> None:
+        """Receive the spaces and bank before the first batch."""
+        self.context = context
+
+    @abc.abstractmethod
+    def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+        """A float vector of length ``2**k``."""

@@ -1,0 +1,79 @@
+"""The :class:`Learner` interface: action values for acting, ``update`` for learning."""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+class Learner(abc.ABC):
+    """A value-based RL learner over a discrete action space.
+
+    Acting and learning are separate: :meth:`action_values` / :meth:`greedy_action` only read,
+    :meth:`update` only learns from one transition. A learner knows nothing about
+    capabilities except the action mask it is handed (``enabled``: a sequence of enabled
+    action indices, or ``None`` for all).
+
+    ``observation_kind`` says what observations it consumes: ``"index"`` (a task's discrete
+    state index, see :class:`~capframe.interfaces.Task`) or ``"vector"`` (the gymnasium
+    observation).
+    """
+
+    observation_kind: str = "index"
+    n_actions: int
+
+    @abc.abstractmethod
+    def action_values(self, observation) -> np.ndarray:
+        """``Q(s, .)`` as a float array of length ``n_actions``."""
+
+    def batch_action_values(self, observations: Sequence) -> np.ndarray:
+        """``(len(observations), n_actions)`` action values. Override when a batch is cheaper."""
+        return np.stack([self.action_values(o) for o in observations])
+
+    @abc.abstractmethod
+    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
+        """The enabled action of highest value (ties: the lowest index)."""
+
+    @abc.abstractmethod
+    def update(
+        self,
+        observation,
+        action: int,
+        reward: float,
+        next_observation,
+        terminated: bool,
+        truncated: bool,
+        next_enabled: Sequence[int] | None = None,
+    ) -> None:
+        """Learn from one transition. ``terminated`` stops bootstrapping; ``truncated`` (a time
+        limit) does not. ``next_enabled`` restricts the bootstrap max to the actions enabled
+        in the next state."""
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Learned parameters as named numpy arrays (nothing that needs pickle)."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Replace the learned parameters; raise :class:`~capframe.errors.CheckpointError` on
+        a shape mismatch, with saved against expected."""
+
+    def copy(self) -> "Learner":
+        """An independent learner with equal parameters."""
+        import copy
+
+        return copy.deepcopy(self)
+
+    def save(self, path: str | Path) -> None:
+        from capframe.checkpoint import save_arrays
+
+        save_arrays(path, self.state_dict(), {"learner": type(self).__name__})
+
+    def load(self, path: str | Path) -> None:
+        from capframe.checkpoint import load_arrays
+
+        arrays, _ = load_arrays(path, expected_meta={"learner": type(self).__name__})
+        self.load_state_dict(arrays)

@@ -1,0 +1,141 @@
+"""The :class:`Task` interface: a gymnasium ``Env`` whose simulated person has capabilities."""
+
+from __future__ import annotations
+
+import abc
+import random
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from capframe.capabilities import CapabilitySpace
+from capframe.errors import ConfigError
+
+
+class Task(gym.Env, abc.ABC):
+    """A collaborative task with a simulated person of known (to the simulator) capabilities.
+
+    Contract, on top of gymnasium's ``Env`` (``reset``/``step``, ``terminated`` apart from
+    ``truncated``, seeding through ``reset(seed=...)``):
+
+    * ``capability_names``: the person's binary capabilities, in bit order (class attribute).
+    * ``action_names``: one name per discrete action; ``action_space`` is ``Discrete(len)``.
+    * ``action_requirements``: ``C(a)`` per action, a tuple of capability names each.
+    * The person's capabilities: ``capabilities=None`` draws a fresh uniformly random
+      combination at every ``reset`` (the paper's random-capability pre-training); otherwise a
+      fixed combination, given as anything :meth:`CapabilitySpace.combination_index` accepts.
+    * A discrete fast path for tabular learners and tight simulation loops:
+      ``n_discrete_states``, :meth:`discretize` (observation -> state index), and
+      :meth:`reset_index` / :meth:`step_index`, which advance the same internal state as
+      ``reset``/``step`` but return the state index and skip building observation arrays.
+      ``discretize(step(a)[0]) == step_index(a)[0]`` for the same random stream.
+    * Randomness comes only from the generator seeded by ``reset(seed=...)`` (a
+      ``random.Random`` seeded from gymnasium's ``np_random`` for per-step speed).
+    """
+
+    capability_names: ClassVar[tuple[str, ...]] = ()
+    action_names: ClassVar[tuple[str, ...]] = ()
+    action_requirements: ClassVar[tuple[tuple[str, ...], ...]] = ()
+    n_discrete_states: int = 0
+
+    def __init__(self, capabilities: Any = None):
+        self.capability_space = CapabilitySpace(self.capability_names)
+        if len(self.action_requirements) != len(self.action_names):
+            raise TypeError(
+                f"{type(self).__name__}: {len(self.action_names)} action names but "
+                f"{len(self.action_requirements)} action requirements"
+            )
+        self.requirement_matrix = self.capability_space.requirement_matrix(
+            self.action_requirements
+        )
+        self.action_space = gym.spaces.Discrete(len(self.action_names))
+        self._rng: random.Random | None = None
+        self._fixed: int | None = None
+        self.set_capabilities(capabilities)
+        self.combination = self._fixed if self._fixed is not None else 0
+
+    # -- capabilities ---------------------------------------------------------------------
+    def set_capabilities(self, capabilities: Any) -> None:
+        """Fix the person's combination (name, index, names or flags), or ``None`` for a fresh
+        random one per episode. Takes effect at the next reset."""
+        self._fixed = (
+            None if capabilities is None else self.capability_space.combination_index(capabilities)
+        )
+
+    @property
+    def random_capabilities(self) -> bool:
+        """Whether each episode draws a fresh random combination."""
+        return self._fixed is None
+
+    def person_has(self, name: str) -> bool:
+        """Whether the current episode's person has capability ``name``."""
+        return bool(self.combination >> self.capability_names.index(name) & 1)
+
+    # -- seeding ----------------------------------------------------------------------------
+    def _seed(self, seed: int | None) -> random.Random:
+        if seed is not None or self._rng is None:
+            gym.Env.reset(self, seed=seed)
+            self._rng = random.Random(int(self.np_random.integers(0, 2**63 - 1)))
+        return self._rng
+
+    def _begin_episode(self, seed: int | None) -> random.Random:
+        rng = self._seed(seed)
+        if self._fixed is None:
+            self.combination = rng.randrange(self.capability_space.n_combinations)
+        else:
+            self.combination = self._fixed
+        return rng
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        state = self.reset_index(seed=seed)
+        return self.observation(), self.info(state)
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(
+                f"invalid action {action!r}: valid actions are 0..{self.action_space.n - 1} "
+                f"({', '.join(self.action_names)})"
+            )
+        state, reward, terminated, truncated = self.step_index(int(action))
+        return self.observation(), reward, terminated, truncated, self.info(state)
+
+    def info(self, state_index: int) -> dict:
+        return {"state_index": state_index, "combination": self.combination}
+
+    # -- to implement -----------------------------------------------------------------------
+    @abc.abstractmethod
+    def reset_index(self, *, seed: int | None = None) -> int:
+        """Start an episode; return the discrete state index. Call ``self._begin_episode(seed)``."""
+
+    @abc.abstractmethod
+    def step_index(self, action: int) -> tuple[int, float, bool, bool]:
+        """Advance one step: ``(state_index, reward, terminated, truncated)``."""
+
+    @abc.abstractmethod
+    def observation(self) -> np.ndarray:
+        """The current observation, an element of ``observation_space``."""
+
+    @abc.abstractmethod
+    def discretize(self, observation: np.ndarray) -> int:
+        """Map an observation to a state index in ``range(n_discrete_states)``."""
+
+    # -- conveniences -----------------------------------------------------------------------
+    @classmethod
+    def describe_actions(cls) -> Sequence[str]:
+        return [
+            f"{n} (needs {'+'.join(r) if r else 'nothing'})"
+            for n, r in zip(cls.action_names, cls.action_requirements)
+        ]
+
+
+def check_combination_spec(task: Task, spec: Any) -> int:
+    """Validate a combination spec against a task, with a message listing valid names."""
+    try:
+        return task.capability_space.combination_index(spec)
+    except ConfigError as exc:
+        raise ConfigError(
+            f"{exc}; valid combinations: {list(task.capability_space.combination_names)}"
+        ) from None

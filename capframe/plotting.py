@@ -1,0 +1,99 @@
+"""PNG plots of an experiment (matplotlib, Agg backend): returns (paper Fig. 2) and the
+capability marginals over evidence steps (paper Fig. 5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from capframe.agent import AGENTS
+from capframe.results import read_estimates, read_returns
+
+COLORS = {"rl": "tab:gray", "rlc": "tab:blue", "rlc-kexp": "tab:red"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_returns(out: Path, early: int, title: str = "") -> Path:
+    plt = _plt()
+    data = read_returns(out)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for agent in AGENTS:
+        if agent not in data:
+            continue
+        mat = np.array([data[agent][k] for k in sorted(data[agent])])
+        m = mat.mean(axis=0)
+        h = 1.96 * mat.std(axis=0, ddof=1) / np.sqrt(len(mat)) if len(mat) > 1 else 0 * m
+        x = np.arange(1, mat.shape[1] + 1)
+        for ax, sl in ((axes[0], slice(None)), (axes[1], slice(0, early))):
+            ax.plot(x[sl], m[sl], color=COLORS[agent], label=agent, lw=1)
+            ax.fill_between(x[sl], (m - h)[sl], (m + h)[sl], color=COLORS[agent], alpha=0.25)
+    axes[0].set_title(f"{title}: all episodes" if title else "all episodes")
+    axes[1].set_title(f"first {early} episodes")
+    for ax in axes:
+        ax.set_xlabel("episode")
+        ax.set_ylabel(f"mean return (95% CI, n = {len(mat)})")
+        ax.legend()
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(out) / "returns.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | None = None
+                   ) -> Path | None:
+    plt = _plt()
+    est = read_estimates(out)
+    agents = [a for a in AGENTS if a in est]
+    if not agents or not combos:
+        return None
+    fig, axes = plt.subplots(len(agents), len(combos), figsize=(4.5 * len(combos),
+                             3.2 * len(agents)), squeeze=False)
+    for i, agent in enumerate(agents):
+        for j, combo in enumerate(combos):
+            ax = axes[i][j]
+            runs = [v for (t, c), v in sorted(est[agent].items()) if c == combo]
+            for name in space.names:
+                by_step: dict[int, list[float]] = {}
+                for caps in runs:
+                    for s, p in caps[name]:
+                        by_step.setdefault(s, []).append(p)
+                steps = np.array(sorted(by_step))
+                if max_step is not None:
+                    steps = steps[steps <= max_step]
+                # average over the trials still updating at that step
+                m = np.array([np.mean(by_step[s]) for s in steps])
+                ax.plot(steps, m, label=f"P({name})")
+            ax.axhline(threshold, color="k", ls=":", lw=1)
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_title(f"{agent}, person: {combo} (n = {len(runs)})")
+            ax.set_xlabel("state-action pairs used as evidence")
+            ax.set_ylabel("mean marginal")
+            ax.legend(fontsize=8)
+            ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(out) / "estimates.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_all(out: Path, cfg, space) -> list[Path]:
+    combos = list(cfg.experiment.plot_combinations) or [
+        n for n in space.combination_names if n != space.combination_name(space.n_combinations - 1)
+    ]
+    paths = [plot_returns(out, cfg.experiment.early_episodes, cfg.task.name)]
+    p = plot_estimates(out, space, combos, cfg.agent.threshold)
+    if p:
+        paths.append(p)
+    return paths

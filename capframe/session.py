@@ -1,0 +1,186 @@
+"""The online estimator a robot embeds (paper Alg. 1).
+
+A :class:`Session` knows nothing about Q-learning: it collects non-exploratory
+state-action pairs, scores each full batch of ``l`` with every evidence source, updates the
+capability model (the posterior becomes the next prior) and masks the actions whose required
+capabilities have a marginal below the threshold ``d``.
+
+    session = Session.from_task(task, model, [policy_source], threshold=0.5, batch_length=10)
+    while running:
+        a = choose(s, session.enabled_actions)          # only enabled actions
+        session.observe(s, a, exploratory=was_random)   # returns True after an update
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from capframe.capabilities import CapabilitySpace, enabled_from_marginals
+from capframe.errors import ConfigError, EvidenceError
+from capframe.interfaces import CapabilityModel, EvidenceBatch, EvidenceContext, EvidenceSource
+
+
+class Session:
+    """Capability estimation alongside any learner."""
+
+    def __init__(self, space: CapabilitySpace, requirements: np.ndarray, model: CapabilityModel,
+                 sources: Sequence[EvidenceSource] = (), *, threshold: float = 0.5,
+                 batch_length: int = 10, context: EvidenceContext | None = None,
+                 record_contributions: bool = False):
+        if not 0.0 <= threshold <= 1.0:
+            raise ConfigError(f"threshold d must lie in [0, 1], got {threshold!r}")
+        if not isinstance(batch_length, int) or batch_length < 1:
+            raise ConfigError(f"batch_length l must be a positive integer, got {batch_length!r}")
+        self.space = space
+        self.requirements = np.asarray(requirements, dtype=bool)
+        if self.requirements.ndim != 2 or self.requirements.shape[1] != space.k:
+            raise ConfigError(f"requirements must be (n_actions, {space.k}), "
+                              f"got {self.requirements.shape}")
+        self.n_actions = self.requirements.shape[0]
+        self.model = model
+        self.sources = list(sources)
+        self.threshold = float(threshold)
+        self.batch_length = batch_length
+        self.record_contributions = record_contributions
+        if context is not None:
+            for s in self.sources:
+                s.bind(context)
+        self._obs: list = []
+        self._actions: list[int] = []
+        self._enabled: list = []
+        self._extras: list = []
+        self.n_evidence = 0
+        """Non-exploratory pairs used as evidence so far (Alg. 1's ``j``)."""
+        self.n_updates = 0
+        self.contributions: list[dict[str, Any]] = []
+        """With ``record_contributions``: per update and source, the step and its L vector."""
+        self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
+        self._refresh_mask()
+
+    @classmethod
+    def from_task(cls, task, model: CapabilityModel, sources: Sequence[EvidenceSource] = (),
+                  *, bank=None, **kwargs) -> "Session":
+        ctx = EvidenceContext(capability_space=task.capability_space,
+                              n_actions=task.action_space.n, bank=bank, task=task)
+        return cls(task.capability_space, task.requirement_matrix, model, sources,
+                   context=ctx, **kwargs)
+
+    # -- the mask -------------------------------------------------------------------------
+    def _refresh_mask(self) -> None:
+        self._marginals = self.model.marginals
+        est = 0
+        for j, m in enumerate(self._marginals.tolist()):
+            if m >= self.threshold:
+                est |= 1 << j
+        self.estimate = est
+        """The combination with each capability present iff its marginal >= d."""
+        cached = self._by_pattern.get(est)
+        if cached is None:  # the mask depends only on which marginals reach d
+            mask = enabled_from_marginals(self._marginals, self.requirements, self.threshold)
+            mask.flags.writeable = False
+            cached = (mask, [int(a) for a in np.flatnonzero(mask)])
+            self._by_pattern[est] = cached
+        self.enabled_mask, self.enabled_actions = cached
+        """``enabled_mask``: bool vector over actions; ``enabled_actions``: their indices
+        (the learner chooses only among these). Treat both as read-only."""
+
+    @property
+    def marginals(self) -> np.ndarray:
+        return self._marginals.copy()
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return self.model.probabilities
+
+    def marginal_dict(self) -> dict[str, float]:
+        return dict(zip(self.space.names, (float(m) for m in self._marginals)))
+
+    # -- evidence -------------------------------------------------------------------------
+    def observe(self, observation, action: int, exploratory: bool,
+                enabled: Sequence[int] | np.ndarray | None = None, extra: Any = None) -> bool:
+        """Record one step (Alg. 1 lines 4-13). Exploratory actions are ignored. ``enabled``:
+        the actions enabled at choice time (indices or a bool mask; default: the current
+        mask). Returns True when this pair completed a batch and the estimate changed."""
+        if exploratory:
+            return False
+        self._obs.append(observation)
+        self._actions.append(action)
+        if enabled is None or enabled is self.enabled_actions:
+            self._enabled.append(self.enabled_mask)  # shared, read-only bool row
+        else:
+            self._enabled.append(enabled)
+        self._extras.append(extra)
+        self.n_evidence += 1
+        if len(self._actions) >= self.batch_length:
+            self.flush()
+            return True
+        return False
+
+    def _mask_rows(self) -> np.ndarray:
+        first = self._enabled[0]
+        if isinstance(first, np.ndarray) and all(e is first for e in self._enabled):
+            return np.broadcast_to(first, (len(self._enabled), self.n_actions))
+        rows = []
+        cache: dict[int, np.ndarray] = {}
+        for e in self._enabled:
+            row = cache.get(id(e))
+            if row is None:
+                arr = np.asarray(e)
+                if arr.dtype == bool:
+                    row = arr
+                else:
+                    row = np.zeros(self.n_actions, dtype=bool)
+                    row[arr.astype(np.intp)] = True
+                cache[id(e)] = row
+            rows.append(row)
+        return np.stack(rows)
+
+    def flush(self) -> None:
+        """Score the pending pairs now (even if fewer than ``l``) and update."""
+        if not self._actions:
+            return
+        batch = EvidenceBatch(observations=self._obs, actions=self._actions,
+                              enabled=self._mask_rows(),
+                              step=self.n_evidence - len(self._actions), extras=self._extras)
+        self._obs, self._actions, self._enabled, self._extras = [], [], [], []
+        total = np.zeros(self.space.n_combinations)
+        parts = []
+        for src in self.sources:
+            ll = np.asarray(src.log_likelihood(batch), dtype=np.float64)
+            self._check(ll, getattr(src, "name", type(src).__name__))
+            total = total + ll
+            parts.append((src, ll))
+        self._apply(total, "+".join(getattr(s, "name", "?") for s in self.sources))
+        if self.record_contributions:
+            for src, ll in parts:
+                self.contributions.append({"step": self.n_evidence,
+                                           "source": getattr(src, "name", "?"), "L": ll})
+
+    def add_evidence(self, log_likelihood: np.ndarray, source: str = "external") -> None:
+        """Add a log-likelihood vector from outside (e.g. a detector), immediately."""
+        ll = np.asarray(log_likelihood, dtype=np.float64)
+        self._check(ll, source)
+        self._apply(ll, source)
+
+    def _check(self, ll: np.ndarray, source: str) -> None:
+        n = self.space.n_combinations
+        if ll.shape != (n,):
+            raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} returned "
+                                f"shape {ll.shape}, expected ({n},)")
+        total = ll.sum()  # NaN or +inf anywhere shows in the sum (-inf alone is allowed)
+        if total != total or total == np.inf:
+            if np.isnan(ll).any() or (ll == np.inf).any():
+                raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} "
+                                    "returned NaN or +inf; the posterior is unchanged")
+
+    def _apply(self, ll: np.ndarray, source: str) -> None:
+        try:
+            self.model.update(ll)
+        except EvidenceError as exc:
+            raise EvidenceError(f"evidence from {source!r} at step {self.n_evidence}: {exc}"
+                                ) from None
+        self.n_updates += 1
+        self._refresh_mask()

@@ -1,0 +1,147 @@
+"""Policy evidence (paper Eq. 4): how likely each combination's pre-trained policy makes the
+non-exploratory actions the online learner chose.
+
+``L[c] = sum_i log pi*(a_i | s_i, c)``, where ``pi*`` is derived from the pre-trained action
+values ``Q*(s, . | c)`` by a strictly positive *likelihood model*, so that one off-policy
+action never zeroes a hypothesis:
+
+* ``boltzmann`` (default): ``pi* = (1 - epsilon) softmax(Q*/temperature) + epsilon/|A|``.
+* ``epsilon-greedy``: ``pi* = (1 - epsilon) [a in argmax Q*]/|argmax| + epsilon/|A|``.
+
+Defaults: ``temperature = 1`` (in reward units: an action worth one step less is e times
+less likely) and ``epsilon = 0.05``.
+
+Two variants of the action set ``A``:
+
+* ``mask_aware = false`` (the paper's, the reproduction setting): ``pi*`` over *all*
+  actions. Once an action is masked, the learner picks among fewer, and scoring that choice
+  against a policy that would have taken the masked action confirms the mask (DESIGN.md §1).
+* ``mask_aware = true``: ``pi*`` renormalised over the actions that were enabled when the
+  choice was made.
+"""
+
+from __future__ import annotations
+
+import attrs
+import numpy as np
+
+import capframe
+from capframe.errors import ConfigError
+from capframe.interfaces import EvidenceBatch, EvidenceSource
+from capframe.registry import ComponentSpec
+
+LIKELIHOODS = ("boltzmann", "epsilon-greedy")
+
+
+def _likelihood(instance, attribute, value):
+    if value not in LIKELIHOODS:
+        raise ValueError(f"likelihood must be one of {list(LIKELIHOODS)}, got {value!r}")
+
+
+def _positive(instance, attribute, value):
+    if not value > 0:
+        raise ValueError(f"{attribute.name} must be > 0, got {value!r}")
+
+
+def _open_unit(instance, attribute, value):
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"{attribute.name} must lie strictly between 0 and 1, got {value!r}")
+
+
+@attrs.frozen
+class PolicyEvidenceParams:
+    """Likelihood model of the pre-trained policies."""
+
+    likelihood: str = attrs.field(default="boltzmann", validator=_likelihood)
+    """``boltzmann`` or ``epsilon-greedy``."""
+    temperature: float = attrs.field(default=1.0, validator=_positive)
+    """Boltzmann temperature, in reward units."""
+    epsilon: float = attrs.field(default=0.05, validator=_open_unit)
+    """Weight of the uniform mixture; keeps every action's probability above epsilon/|A|."""
+    mask_aware: bool = False
+    """Renormalise over the actions enabled at choice time (see module docstring)."""
+    weight: float = attrs.field(default=1.0, validator=_positive)
+    """Tempering: the log-likelihood is multiplied by this."""
+
+
+def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenceParams
+                     ) -> np.ndarray:
+    """``log pi*(. | s, c)`` from values ``q`` of shape ``(..., n_actions)``; ``enabled`` (bool,
+    broadcastable) restricts and renormalises over the enabled actions."""
+    q = np.asarray(q, dtype=np.float64)
+    if enabled is None:
+        enabled = np.ones(q.shape[-1], dtype=bool)
+    enabled = np.broadcast_to(enabled, q.shape)
+    n = enabled.sum(axis=-1, keepdims=True)
+    if p.likelihood == "boltzmann":
+        z = np.where(enabled, q / p.temperature, -np.inf)
+        z = z - z.max(axis=-1, keepdims=True)
+        e = np.exp(z)
+        core = e / e.sum(axis=-1, keepdims=True)
+    else:
+        qm = np.where(enabled, q, -np.inf)
+        best = (qm == qm.max(axis=-1, keepdims=True)) & enabled
+        core = best / best.sum(axis=-1, keepdims=True)
+    probs = (1.0 - p.epsilon) * core + p.epsilon / n
+    with np.errstate(divide="ignore"):
+        return np.where(enabled, np.log(probs), -np.inf)
+
+
+class PolicyEvidence(EvidenceSource):
+    """Eq. 4 scored against the bank's policies."""
+
+    name = "policy"
+
+    def __init__(self, params: PolicyEvidenceParams | None = None):
+        self.params = params or PolicyEvidenceParams()
+        self._tables: dict[bytes, np.ndarray] = {}
+
+    def bind(self, context) -> None:
+        if context.bank is None:
+            raise ConfigError("the 'policy' evidence source needs a policy bank (pre-training)")
+        super().bind(context)
+        self._tables = {}
+
+    def _table(self, mask: np.ndarray | None) -> np.ndarray | None:
+        """For a tabular bank: ``log pi*`` for every state under one action mask, cached
+        (there are at most as many masks as capability patterns)."""
+        q = self.context.bank.tabular
+        if q is None:
+            return None
+        key = b"all" if mask is None else mask.tobytes()
+        t = self._tables.get(key)
+        if t is None:
+            t = policy_log_probs(q, mask, self.params)
+            t.flags.writeable = False
+            self._tables[key] = t
+        return t
+
+    def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+        actions = batch.actions
+        if self.context.bank.tabular is not None:
+            states = np.asarray(batch.observations, dtype=np.intp)
+            if not self.params.mask_aware:
+                picked = self._table(None)[:, states, actions]
+            else:
+                picked = np.empty((self.context.bank.space.n_combinations, len(actions)))
+                masks, inverse = np.unique(batch.enabled, axis=0, return_inverse=True)
+                for m, mask in enumerate(masks):
+                    rows = np.flatnonzero(inverse.ravel() == m)
+                    picked[:, rows] = self._table(mask)[:, states[rows], actions[rows]]
+            return self.params.weight * picked.sum(axis=1)
+        q = self.context.bank.values(batch.observations)  # (C, l, A)
+        enabled = batch.enabled[None, :, :] if self.params.mask_aware else None
+        logp = policy_log_probs(q, enabled, self.params)
+        picked = logp[:, np.arange(len(actions)), actions]  # (C, l)
+        return self.params.weight * picked.sum(axis=1)
+
+
+def _factory(params: PolicyEvidenceParams) -> PolicyEvidence:
+    return PolicyEvidence(params)
+
+
+@capframe.hookimpl
+def capframe_register_evidence_sources():
+    return [ComponentSpec(name="policy", kind="evidence", factory=_factory,
+                          params=PolicyEvidenceParams,
+                          description="paper Eq. 4: greedy actions scored by pre-trained policies")]

@@ -1,0 +1,133 @@
+"""Tabular Q-learning on a task's discrete state index.
+
+Observations are the task's discrete state indices (``Task.n_discrete_states``,
+``Task.discretize``); the task documents its own discretisation. The table is a list of
+Python lists: for tasks of a few hundred states, per-step numpy calls on 9-element rows cost
+more than the whole update (DESIGN.md §4), while :meth:`state_dict` gives a numpy array.
+
+Update (Watkins)::
+
+    target = r                                    if terminated
+           = r + gamma * max_{a' enabled} Q(s', a')  otherwise (also when truncated)
+    Q(s, a) += alpha * (target - Q(s, a))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import attrs
+import numpy as np
+
+import capframe
+from capframe.errors import CheckpointError
+from capframe.interfaces import Learner
+from capframe.registry import ComponentSpec
+
+
+def _unit(instance, attribute, value):
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{attribute.name} must lie in [0, 1], got {value!r}")
+
+
+@attrs.frozen
+class TabularQParams:
+    """Q-learning parameters (paper §VI-B, Fig. 2b defaults)."""
+
+    alpha: float = attrs.field(default=0.1, validator=_unit)
+    """Learning rate."""
+    gamma: float = attrs.field(default=0.95, validator=_unit)
+    """Discount factor."""
+    initial_value: float = 0.0
+    """Initial value of every table entry (before any pre-trained initialisation)."""
+
+
+class TabularQ(Learner):
+    """Q-table over ``n_states`` x ``n_actions``."""
+
+    observation_kind = "index"
+
+    def __init__(self, n_states: int, n_actions: int, params: TabularQParams | None = None):
+        if n_states <= 0 or n_actions <= 0:
+            raise ValueError(f"need n_states > 0 and n_actions > 0, got {n_states}, {n_actions}")
+        self.params = params or TabularQParams()
+        self.n_states = n_states
+        self.n_actions = n_actions
+        self.alpha = self.params.alpha
+        self.gamma = self.params.gamma
+        v = float(self.params.initial_value)
+        self.q: list[list[float]] = [[v] * n_actions for _ in range(n_states)]
+        self._all = list(range(n_actions))
+
+    def action_values(self, observation) -> np.ndarray:
+        return np.array(self.q[int(observation)], dtype=np.float64)
+
+    def batch_action_values(self, observations: Sequence) -> np.ndarray:
+        return self.table[np.asarray(observations, dtype=np.intp)]
+
+    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
+        row = self.q[observation]
+        if enabled is None:
+            enabled = self._all
+        best = enabled[0]
+        bv = row[best]
+        for a in enabled:
+            v = row[a]
+            if v > bv:
+                best, bv = a, v
+        return best
+
+    def update(self, observation, action, reward, next_observation, terminated, truncated,
+               next_enabled=None) -> None:
+        row = self.q[observation]
+        if terminated:
+            target = reward
+        else:
+            nrow = self.q[next_observation]
+            if next_enabled is None:
+                m = max(nrow)
+            else:
+                m = max([nrow[a] for a in next_enabled])
+            target = reward + self.gamma * m
+        row[action] += self.alpha * (target - row[action])
+
+    # -- parameters ---------------------------------------------------------------------
+    @property
+    def table(self) -> np.ndarray:
+        """The Q-table as a ``(n_states, n_actions)`` float64 array (a copy)."""
+        return np.array(self.q, dtype=np.float64)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"q": self.table}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if "q" not in state:
+            raise CheckpointError(f"tabular-q state needs array 'q', got {sorted(state)}")
+        q = np.asarray(state["q"], dtype=np.float64)
+        want = (self.n_states, self.n_actions)
+        if q.shape != want:
+            raise CheckpointError(f"Q-table shape: saved {q.shape}, expected {want}")
+        if not np.all(np.isfinite(q)):
+            raise CheckpointError("Q-table contains non-finite values")
+        self.q = q.tolist()
+
+    def copy(self) -> "TabularQ":
+        new = TabularQ(self.n_states, self.n_actions, self.params)
+        new.q = [row[:] for row in self.q]
+        return new
+
+
+def _factory(params: TabularQParams, task) -> TabularQ:
+    n = getattr(task, "n_discrete_states", 0)
+    if not n:
+        raise capframe.ConfigError(
+            f"tabular-q needs a task with a discrete state index (n_discrete_states > 0); "
+            f"{type(task).__name__} has none")
+    return TabularQ(n, task.action_space.n, params)
+
+
+@capframe.hookimpl
+def capframe_register_learners():
+    return [ComponentSpec(name="tabular-q", kind="learner", factory=_factory,
+                          params=TabularQParams,
+                          description="tabular Q-learning on the task's discrete state index")]

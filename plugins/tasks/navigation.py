@@ -1,0 +1,285 @@
+r"""The robot navigation task of the paper (§V-A): lead a person to a goal on a 7x6 map.
+
+The paper's map is a figure that did not survive into the text, so this map is designed to
+keep the paper's ingredients (fixed start and goal, two doors that give shortcuts) and to make
+*each* capability change the optimal policy and its return, also in the presence of the other::
+
+      x: 0 1 2 3 4 5 6
+    y=5  S . D . . . .        S start (0, 5)      G goal (6, 0)
+    y=4  . . # . # . .        # wall              D door (2, 5) and (4, 0)
+    y=3  . . # . # . .
+    y=2  . . # . # . .
+    y=1  . . # . # . .
+    y=0  . . . . D . G
+
+* Two walls make a serpentine: without doors the only way is down, through the gap at
+  (2, 0), up, through the gap at (4, 5) and down again, 21 units.
+* Each door alone is a shortcut of 11 units (plus one ``open_door`` request): through
+  (2, 5) along the top, or down the left and through (4, 0). ``open`` therefore decides the
+  route, and a person without it makes the robot take the serpentine.
+* Both routes have straight runs of 5 units and more, where ``fast`` moves (2 units)
+  nearly halve the number of steps. A person without ``fast`` tolerates one fast move (the
+  distance becomes 1, which does not exceed 1) but a second in a row costs -50.
+
+Measured optimal returns (pre-trained greedy policy, doors closed at start): see the README.
+
+Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
+
+* Actions: ``{slow,fast}_{north,east,south,west}`` and ``open_door``. Slow moves go 1 unit,
+  fast moves 2; a move stops early at a wall, a closed door or the map edge.
+  ``C(fast_*) = {fast}``, ``C(open_door) = {open}``, slow moves need nothing.
+* ``open_door`` asks the person to open every closed door 4-adjacent to the robot; a person
+  with ``open`` does so, except that they refuse with P = 0.05; a person without ``open``
+  never does. The robot stays where it is.
+* The person follows the robot's trail. ``distance`` counts trail units between them. A
+  person with ``fast`` catches up every step, except with P = 0.05 when they make a slow
+  step; a slow step covers 1 unit: ``distance = max(0, distance + moved - 1)``.
+* Rewards: -1 every step; +50 on reaching the goal (which ends the episode, ``terminated``);
+  -50 whenever the distance exceeds 1, after which the robot waits for the person (distance
+  back to 0; waiting takes no extra step). Time limit ``max_steps`` (``truncated``).
+* Each door is open at the start of an episode with P = 0.1.
+* Observation: ``[x, y, perceived distance, door 1 open, door 2 open]`` (float32), the
+  perceived distance being the true one plus Gaussian noise (mu = 0, sigma = 0.05).
+* Discretisation (:meth:`NavigationTask.discretize`) for tabular learners: cell (42) x
+  rounded perceived distance clipped to 0..2 (3) x door states (4) = 504 states.
+"""
+
+from __future__ import annotations
+
+import attrs
+import gymnasium as gym
+import numpy as np
+
+import capframe
+from capframe.interfaces import Task
+from capframe.registry import ComponentSpec
+
+WIDTH, HEIGHT = 7, 6
+MAP = (  # top row first, as drawn above
+    "S.D....",
+    "..#.#..",
+    "..#.#..",
+    "..#.#..",
+    "..#.#..",
+    "....D.G",
+)
+START = (0, 5)
+GOAL = (6, 0)
+DOORS = ((2, 5), (4, 0))
+N_DIST = 3  # perceived distance buckets 0, 1, >=2
+
+_DIRS = ((0, 1), (1, 0), (0, -1), (-1, 0))  # north, east, south, west
+
+
+def _cell(x: int, y: int) -> str:
+    return MAP[HEIGHT - 1 - y][x]
+
+
+def _pos_index(x: int, y: int) -> int:
+    return y * WIDTH + x
+
+
+def _positive(instance, attribute, value):
+    if value <= 0:
+        raise ValueError(f"{attribute.name} must be > 0, got {value!r}")
+
+
+def _probability(instance, attribute, value):
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{attribute.name} must be a probability in [0, 1], got {value!r}")
+
+
+def _non_negative(instance, attribute, value):
+    if value < 0:
+        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
+
+
+@attrs.frozen
+class NavigationParams:
+    """Parameters of the navigation task; defaults are the paper's (§V-A)."""
+
+    max_steps: int = attrs.field(default=100, validator=_positive)
+    """Time limit per episode (``truncated`` when reached). Not given in the paper."""
+    distance_noise: float = attrs.field(default=0.05, validator=_non_negative)
+    """Standard deviation of the Gaussian noise on the perceived distance."""
+    door_open_p: float = attrs.field(default=0.1, validator=_probability)
+    """Probability that each door is open at the start of an episode."""
+    slow_step_p: float = attrs.field(default=0.05, validator=_probability)
+    """Probability that a person with ``fast`` makes a slow step anyway."""
+    refuse_p: float = attrs.field(default=0.05, validator=_probability)
+    """Probability that a person with ``open`` refuses to open a door."""
+    step_reward: float = -1.0
+    """Reward of every step."""
+    goal_reward: float = 50.0
+    """Added on reaching the goal."""
+    distance_penalty: float = -50.0
+    """Added when the distance to the person exceeds 1 unit."""
+
+
+class NavigationTask(Task):
+    """Lead a person from start to goal; see the module docstring for the map and rules."""
+
+    metadata = {"render_modes": ["ansi"]}
+    capability_names = ("fast", "open")
+    action_names = (
+        "slow_north", "slow_east", "slow_south", "slow_west",
+        "fast_north", "fast_east", "fast_south", "fast_west",
+        "open_door",
+    )
+    action_requirements = ((),) * 4 + (("fast",),) * 4 + (("open",),)
+    n_discrete_states = WIDTH * HEIGHT * N_DIST * 4
+    OPEN_DOOR = 8
+
+    def __init__(self, capabilities=None, params: NavigationParams | None = None,
+                 render_mode: str | None = None, **kwargs):
+        if kwargs:
+            params = attrs.evolve(params or NavigationParams(), **kwargs)
+        self.params = params or NavigationParams()
+        super().__init__(capabilities)
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Box(
+            low=np.array([0, 0, -np.inf, 0, 0], dtype=np.float32),
+            high=np.array([WIDTH - 1, HEIGHT - 1, np.inf, 1, 1], dtype=np.float32),
+            dtype=np.float32,
+        )
+        # Precomputed move table: (cell, door bits, action) -> (cell, units moved); the
+        # inner loop is then a list lookup (DESIGN.md §4).
+        free = [[_cell(x, y) != "#" for y in range(HEIGHT)] for x in range(WIDTH)]
+        door_at = {d: i for i, d in enumerate(DOORS)}
+        self._moves = []
+        for cell in range(WIDTH * HEIGHT):
+            cx, cy = cell % WIDTH, cell // WIDTH
+            per_doors = []
+            for bits in range(4):
+                row = []
+                for action in range(8):
+                    dx, dy = _DIRS[action & 3]
+                    x, y, moved = cx, cy, 0
+                    for _ in range(2 if action >= 4 else 1):
+                        nx, ny = x + dx, y + dy
+                        if not (0 <= nx < WIDTH and 0 <= ny < HEIGHT) or not free[nx][ny]:
+                            break
+                        door = door_at.get((nx, ny))
+                        if door is not None and not bits >> door & 1:
+                            break
+                        x, y, moved = nx, ny, moved + 1
+                    row.append((y * WIDTH + x, moved))
+                per_doors.append(row)
+            self._moves.append(per_doors)
+        # door bits opened by open_door at each cell (4-adjacent doors)
+        self._adjacent = [
+            sum(1 << i for i, (dx, dy) in enumerate(DOORS)
+                if abs(dx - c % WIDTH) + abs(dy - c // WIDTH) == 1)
+            for c in range(WIDTH * HEIGHT)
+        ]
+        self._door_at = door_at
+        self._goal = GOAL[1] * WIDTH + GOAL[0]
+        self.cell = START[1] * WIDTH + START[0]
+        self.door_bits = 0
+        self.distance = 0
+        self.perceived = 0.0
+        self.t = 0
+
+    @property
+    def x(self) -> int:
+        return self.cell % WIDTH
+
+    @property
+    def y(self) -> int:
+        return self.cell // WIDTH
+
+    @property
+    def doors(self) -> tuple[bool, bool]:
+        return (bool(self.door_bits & 1), bool(self.door_bits & 2))
+
+    # -- core dynamics ------------------------------------------------------------------
+    def _state_index(self) -> int:
+        d = int(self.perceived + 0.5)  # rounded (half up), clipped to 0..N_DIST-1
+        d = 0 if d < 0 else (N_DIST - 1 if d >= N_DIST else d)
+        return (self.cell * N_DIST + d) * 4 + self.door_bits
+
+    def _perceive(self) -> None:
+        sigma = self.params.distance_noise
+        self.perceived = self.distance + (self._rng.gauss(0.0, sigma) if sigma > 0 else 0.0)
+
+    def reset_index(self, *, seed: int | None = None) -> int:
+        rng = self._begin_episode(seed)
+        p = self.params
+        self.cell = START[1] * WIDTH + START[0]
+        self.door_bits = (rng.random() < p.door_open_p) | ((rng.random() < p.door_open_p) << 1)
+        self.distance = 0
+        self.t = 0
+        self._fast = self.person_has("fast")
+        self._open = self.person_has("open")
+        self._perceive()
+        return self._state_index()
+
+    def step_index(self, action: int) -> tuple[int, float, bool, bool]:
+        p = self.params
+        rng = self._rng
+        reward = p.step_reward
+        if action == 8:
+            moved = 0
+            closed = self._adjacent[self.cell] & ~self.door_bits
+            if closed and self._open and rng.random() >= p.refuse_p:
+                self.door_bits |= closed
+        else:
+            self.cell, moved = self._moves[self.cell][self.door_bits][action]
+        # the person follows the trail
+        if self._fast and rng.random() >= p.slow_step_p:
+            self.distance = 0
+        else:
+            d = self.distance + moved - 1
+            self.distance = d if d > 0 else 0
+        if self.distance > 1:
+            reward += p.distance_penalty
+            self.distance = 0  # the robot waits until the person has caught up
+        self.t += 1
+        terminated = self.cell == self._goal
+        if terminated:
+            reward += p.goal_reward
+        truncated = not terminated and self.t >= p.max_steps
+        sigma = p.distance_noise
+        self.perceived = self.distance + (rng.gauss(0.0, sigma) if sigma > 0 else 0.0)
+        d = int(self.perceived + 0.5)
+        d = 0 if d < 0 else (2 if d > 2 else d)
+        return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
+
+    # -- gymnasium side -----------------------------------------------------------------
+    def observation(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.perceived, self.doors[0], self.doors[1]],
+                        dtype=np.float32)
+
+    def discretize(self, observation) -> int:
+        x, y, dist, d1, d2 = (float(v) for v in observation)
+        d = int(dist + 0.5)
+        d = min(max(d, 0), N_DIST - 1)
+        return ((int(y) * WIDTH + int(x)) * N_DIST + d) * 4 + int(d1 > 0.5) + 2 * int(d2 > 0.5)
+
+    def render(self):
+        rows = []
+        for y in range(HEIGHT - 1, -1, -1):
+            row = []
+            for x in range(WIDTH):
+                c = _cell(x, y)
+                if (x, y) == (self.x, self.y):
+                    c = "R"
+                elif (x, y) in self._door_at:
+                    c = "_" if self.door_bits >> self._door_at[(x, y)] & 1 else "D"
+                elif c == "S":
+                    c = "."
+                row.append(c)
+            rows.append(" ".join(row))
+        return "\n".join(rows) + f"\ndistance={self.distance} t={self.t}\n"
+
+
+def _factory(params: NavigationParams, capabilities=None) -> NavigationTask:
+    return NavigationTask(capabilities=capabilities, params=params)
+
+
+@capframe.hookimpl
+def capframe_register_tasks():
+    return [ComponentSpec(
+        name="navigation", kind="task", factory=_factory, params=NavigationParams,
+        gym_id="capframe/Navigation-v0",
+        description="paper §V-A: lead a person over a 7x6 map with two doors (fast, open)")]
