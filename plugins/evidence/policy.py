@@ -123,8 +123,12 @@ class PolicyEvidence(EvidenceSource):
             if not self.params.mask_aware:
                 picked = self._table(None)[:, states, actions]
             else:
+                enabled = batch.enabled
+                if enabled.strides[0] == 0 or (enabled == enabled[0]).all():
+                    picked = self._table(np.ascontiguousarray(enabled[0]))[:, states, actions]
+                    return self.params.weight * picked.sum(axis=1)
                 picked = np.empty((self.context.bank.space.n_combinations, len(actions)))
-                masks, inverse = np.unique(batch.enabled, axis=0, return_inverse=True)
+                masks, inverse = np.unique(enabled, axis=0, return_inverse=True)
                 for m, mask in enumerate(masks):
                     rows = np.flatnonzero(inverse.ravel() == m)
                     picked[:, rows] = self._table(mask)[:, states[rows], actions[rows]]
