@@ -22,52 +22,38 @@ import attrs
 from capframe.bank import PolicyBank
 from capframe.interfaces import Learner, Task
 from capframe.session import Session
+from capframe.validators import at_least_one, non_negative, open_unit_interval, unit_interval
 
 AGENTS = ("rl", "rlc", "rlc-kexp")
 INITS = ("random", "all-capable")
-
-
-def _unit(instance, attribute, value):
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{attribute.name} must lie in [0, 1], got {value!r}")
-
-
-def _open_unit(instance, attribute, value):
-    if not 0.0 < value < 1.0:
-        raise ValueError(f"{attribute.name} must lie strictly between 0 and 1, got {value!r}")
-
-
-def _non_negative(instance, attribute, value):
-    if value < 0:
-        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
-
-
-def _positive(instance, attribute, value):
-    if value < 1:
-        raise ValueError(f"{attribute.name} must be >= 1, got {value!r}")
 
 
 @attrs.frozen
 class AgentParams:
     """Online learning and estimation (paper §VI-B; defaults: navigation, Fig. 2b)."""
 
-    epsilon: float = attrs.field(default=0.4, validator=_unit)
+    epsilon: float = attrs.field(default=0.4, validator=unit_interval)
     """Exploration rate of epsilon-greedy."""
     epsilon_final: float = attrs.field(default=-1.0)
     """If in [0, 1]: epsilon decays linearly to this over ``epsilon_decay_episodes``; the
     default (-1) keeps epsilon constant, as in the paper."""
-    epsilon_decay_episodes: int = attrs.field(default=0, validator=_non_negative)
+    epsilon_decay_episodes: int = attrs.field(default=0, validator=non_negative)
     """Episodes over which epsilon decays (with ``epsilon_final``)."""
-    k: float = attrs.field(default=0.75, validator=_unit)
+    k: float = attrs.field(default=0.75, validator=unit_interval)
     """Initial probability of taking the pre-trained advice when exploring (Alg. 2)."""
-    k_decay: int = attrs.field(default=2000, validator=_positive)
+    k_decay: int = attrs.field(default=2000, validator=at_least_one)
     """Advice steps over which k decays linearly to 0 (Alg. 2's d(n))."""
-    prior: float = attrs.field(default=0.8, validator=_open_unit)
+    prior: float = attrs.field(default=0.8, validator=open_unit_interval)
     """Prior probability of each capability, independently."""
-    threshold: float = attrs.field(default=0.5, validator=_unit)
+    threshold: float = attrs.field(default=0.5, validator=unit_interval)
     """d: an action is enabled when all its capabilities have marginal >= d."""
-    batch_length: int = attrs.field(default=10, validator=_positive)
+    batch_length: int = attrs.field(default=10, validator=at_least_one)
     """l: evidence pairs per posterior update."""
+    evidence_min_visits: int = attrs.field(default=0, validator=non_negative)
+    """A greedy pair counts as evidence only once the learner has updated its values in that
+    state this many times online: only actions of the *improved* policy, not ones inherited
+    from the initial value function. 0 (default) is the paper's Alg. 1: every
+    non-exploratory pair counts. Needs hashable observations (a discrete state index)."""
 
     def epsilon_at(self, episode: int) -> float:
         if 0.0 <= self.epsilon_final <= 1.0 and self.epsilon_decay_episodes > 0:
@@ -102,6 +88,8 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
     total_steps = 0
     k0, k_decay = params.k, params.k_decay
     rand = rng.random
+    min_visits = params.evidence_min_visits
+    visits: dict = {}
     greedy = learner.greedy_action
     update = learner.update
     step = task.step_index
@@ -124,7 +112,13 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
             s2, r, terminated, truncated = step(a)
             g += r
             total_steps += 1
-            if session is not None and not explore:
+            if min_visits:
+                n_s = visits.get(s, 0)
+                visits[s] = n_s + 1
+                informative = n_s >= min_visits
+            else:
+                informative = True
+            if session is not None and not explore and informative:
                 if session.observe(s, a, False, enabled):
                     enabled = session.enabled_actions
                     updates += 1
@@ -146,13 +140,13 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
 class PretrainParams:
     """Pre-training in simulation (paper §V-B): epsilon-greedy Q-learning with a known person."""
 
-    episodes: int = attrs.field(default=3000, validator=_positive)
+    episodes: int = attrs.field(default=3000, validator=at_least_one)
     """Episodes per capability combination."""
-    random_episodes: int = attrs.field(default=0, validator=_non_negative)
+    random_episodes: int = attrs.field(default=0, validator=non_negative)
     """Episodes of the random-capability policy (0: ``episodes`` x number of combinations)."""
-    epsilon_start: float = attrs.field(default=1.0, validator=_unit)
+    epsilon_start: float = attrs.field(default=1.0, validator=unit_interval)
     """Exploration at the first pre-training episode."""
-    epsilon_end: float = attrs.field(default=0.1, validator=_unit)
+    epsilon_end: float = attrs.field(default=0.1, validator=unit_interval)
     """Exploration at the last, reached linearly."""
     bank: str = ""
     """Path of a saved bank to load instead of pre-training (``capframe pretrain`` writes it)."""

@@ -14,16 +14,7 @@ import attrs
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
 from capframe.errors import ConfigError, UnknownComponentError
 from capframe.registry import ComponentSpec, Registry, attrs_problems, parse_attrs
-
-
-def _positive(instance, attribute, value):
-    if value < 1:
-        raise ValueError(f"{attribute.name} must be >= 1, got {value!r}")
-
-
-def _non_negative(instance, attribute, value):
-    if value < 0:
-        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
+from capframe.validators import at_least_one, non_negative
 
 
 def _agents(instance, attribute, value):
@@ -41,9 +32,9 @@ def _init(instance, attribute, value):
 class ExperimentParams:
     """The experiment grid: trials x combinations x agents (paper §VI-B)."""
 
-    trials: int = attrs.field(default=30, validator=_positive)
+    trials: int = attrs.field(default=30, validator=at_least_one)
     """Independent trials per combination and agent."""
-    episodes: int = attrs.field(default=1000, validator=_positive)
+    episodes: int = attrs.field(default=1000, validator=at_least_one)
     """Online episodes per trial."""
     agents: tuple[str, ...] = attrs.field(default=AGENTS, converter=tuple, validator=_agents)
     """Which of rl, rlc, rlc-kexp to run."""
@@ -51,14 +42,14 @@ class ExperimentParams:
     """The persons' combinations (names like ``fast+open``/``none``); empty: all ``2**k``."""
     init: str = attrs.field(default="random", validator=_init)
     """Initial value function: ``random`` (paper Fig. 2b) or ``all-capable`` (Fig. 2a)."""
-    workers: int = attrs.field(default=0, validator=_non_negative)
+    workers: int = attrs.field(default=0, validator=non_negative)
     """Worker processes (0: one per CPU). Results do not depend on it."""
-    early_episodes: int = attrs.field(default=100, validator=_positive)
+    early_episodes: int = attrs.field(default=100, validator=at_least_one)
     """Episodes counted as "early" in the summary table."""
     plot_combinations: tuple[str, ...] = attrs.field(default=(), converter=tuple)
     """Combinations whose marginals are plotted over steps (paper Fig. 5); empty: all
     combinations with an absent capability."""
-    record_every: int = attrs.field(default=1, validator=_positive)
+    record_every: int = attrs.field(default=1, validator=at_least_one)
     """Write the marginals after every this many posterior updates."""
 
 

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import attrs
-import numpy as np
 
 from capframe import seeding
 from capframe.agent import AGENTS, pretrain_policy, run_online

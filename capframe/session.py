@@ -170,7 +170,8 @@ class Session:
         if ll.shape != (n,):
             raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} returned "
                                 f"shape {ll.shape}, expected ({n},)")
-        total = ll.sum()  # NaN or +inf anywhere shows in the sum (-inf alone is allowed)
+        with np.errstate(invalid="ignore", over="ignore"):
+            total = ll.sum()  # NaN or +inf anywhere shows in the sum (-inf alone is allowed)
         if total != total or total == np.inf:
             if np.isnan(ll).any() or (ll == np.inf).any():
                 raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} "

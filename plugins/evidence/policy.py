@@ -29,6 +29,7 @@ import capframe
 from capframe.errors import ConfigError
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
+from capframe.validators import open_unit_interval, positive
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
 
@@ -38,29 +39,19 @@ def _likelihood(instance, attribute, value):
         raise ValueError(f"likelihood must be one of {list(LIKELIHOODS)}, got {value!r}")
 
 
-def _positive(instance, attribute, value):
-    if not value > 0:
-        raise ValueError(f"{attribute.name} must be > 0, got {value!r}")
-
-
-def _open_unit(instance, attribute, value):
-    if not 0.0 < value < 1.0:
-        raise ValueError(f"{attribute.name} must lie strictly between 0 and 1, got {value!r}")
-
-
 @attrs.frozen
 class PolicyEvidenceParams:
     """Likelihood model of the pre-trained policies."""
 
     likelihood: str = attrs.field(default="boltzmann", validator=_likelihood)
     """``boltzmann`` or ``epsilon-greedy``."""
-    temperature: float = attrs.field(default=1.0, validator=_positive)
+    temperature: float = attrs.field(default=1.0, validator=positive)
     """Boltzmann temperature, in reward units."""
-    epsilon: float = attrs.field(default=0.05, validator=_open_unit)
+    epsilon: float = attrs.field(default=0.05, validator=open_unit_interval)
     """Weight of the uniform mixture; keeps every action's probability above epsilon/|A|."""
     mask_aware: bool = False
     """Renormalise over the actions enabled at choice time (see module docstring)."""
-    weight: float = attrs.field(default=1.0, validator=_positive)
+    weight: float = attrs.field(default=1.0, validator=positive)
     """Tempering: the log-likelihood is multiplied by this."""
 
 

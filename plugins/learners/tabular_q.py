@@ -23,20 +23,16 @@ import capframe
 from capframe.errors import CheckpointError
 from capframe.interfaces import Learner
 from capframe.registry import ComponentSpec
-
-
-def _unit(instance, attribute, value):
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{attribute.name} must lie in [0, 1], got {value!r}")
+from capframe.validators import unit_interval
 
 
 @attrs.frozen
 class TabularQParams:
     """Q-learning parameters (paper §VI-B, Fig. 2b defaults)."""
 
-    alpha: float = attrs.field(default=0.1, validator=_unit)
+    alpha: float = attrs.field(default=0.1, validator=unit_interval)
     """Learning rate."""
-    gamma: float = attrs.field(default=0.95, validator=_unit)
+    gamma: float = attrs.field(default=0.95, validator=unit_interval)
     """Discount factor."""
     initial_value: float = 0.0
     """Initial value of every table entry (before any pre-trained initialisation)."""

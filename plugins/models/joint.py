@@ -64,10 +64,16 @@ class JointCapabilityModel(CapabilityModel):
         n = self.space.n_combinations
         if ll.shape != (n,):
             raise EvidenceError(f"log-likelihood has shape {ll.shape}, expected ({n},)")
-        total = ll.sum()
+        with np.errstate(invalid="ignore", over="ignore"):
+            total = ll.sum()  # NaN or +inf anywhere shows here (inf - inf gives NaN)
         if (total != total or total == np.inf) and (np.isnan(ll).any() or (ll == np.inf).any()):
             raise EvidenceError("log-likelihood contains NaN or +inf; only finite values and "
                                 "-inf (ruled out) are valid")
+        # shift L by its finite max first: a huge common offset (1e17, 1e300) would
+        # otherwise swamp the log-sum-exp correction and leave the posterior unnormalised
+        finite = ll[np.isfinite(ll)]
+        if finite.size:
+            ll = ll - finite.max()
         new = self._log + ll
         z = logsumexp(new)
         if not np.isfinite(z):

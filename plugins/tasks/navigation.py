@@ -53,6 +53,7 @@ import numpy as np
 import capframe
 from capframe.interfaces import Task
 from capframe.registry import ComponentSpec
+from capframe.validators import non_negative, positive, unit_interval
 
 WIDTH, HEIGHT = 7, 6
 MAP = (  # top row first, as drawn above
@@ -79,34 +80,19 @@ def _pos_index(x: int, y: int) -> int:
     return y * WIDTH + x
 
 
-def _positive(instance, attribute, value):
-    if value <= 0:
-        raise ValueError(f"{attribute.name} must be > 0, got {value!r}")
-
-
-def _probability(instance, attribute, value):
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{attribute.name} must be a probability in [0, 1], got {value!r}")
-
-
-def _non_negative(instance, attribute, value):
-    if value < 0:
-        raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
-
-
 @attrs.frozen
 class NavigationParams:
     """Parameters of the navigation task; defaults are the paper's (§V-A)."""
 
-    max_steps: int = attrs.field(default=100, validator=_positive)
+    max_steps: int = attrs.field(default=100, validator=positive)
     """Time limit per episode (``truncated`` when reached). Not given in the paper."""
-    distance_noise: float = attrs.field(default=0.05, validator=_non_negative)
+    distance_noise: float = attrs.field(default=0.05, validator=non_negative)
     """Standard deviation of the Gaussian noise on the perceived distance."""
-    door_open_p: float = attrs.field(default=0.1, validator=_probability)
+    door_open_p: float = attrs.field(default=0.1, validator=unit_interval)
     """Probability that each door is open at the start of an episode."""
-    slow_step_p: float = attrs.field(default=0.05, validator=_probability)
+    slow_step_p: float = attrs.field(default=0.05, validator=unit_interval)
     """Probability that a person with ``fast`` makes a slow step anyway."""
-    refuse_p: float = attrs.field(default=0.05, validator=_probability)
+    refuse_p: float = attrs.field(default=0.05, validator=unit_interval)
     """Probability that a person with ``open`` refuses to open a door."""
     step_reward: float = -1.0
     """Reward of every step."""

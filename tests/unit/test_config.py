@@ -1,0 +1,175 @@
+"""TOML configs: every problem at once, with the dotted path; the CLI exits with 2."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from capframe.cli import main
+from capframe.config import load_config
+from capframe.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+BAD = textwrap.dedent("""
+    seed = 3
+    sede = 4                    # unknown top-level key
+
+    [experiment]
+    trials = "many"             # wrong type
+    episods = 10                # unknown key
+
+    [task]
+    name = "navigaton"          # unknown component name
+
+    [learner]
+    name = "tabular-q"
+    alpha = "fast"              # wrong type
+    gama = 0.9                  # unknown key
+
+    [agent]
+    epsilon = 0.4
+    batch_length = 2.5          # wrong type
+
+    [[evidence]]
+    name = "policy"
+    mask_aware = "yes"          # wrong type
+
+    [[evidence]]
+    name = "polcy"              # unknown component name
+""")
+
+
+def _write(tmp_path, text, name="bad.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_every_problem_is_reported_at_once_with_its_dotted_path(tmp_path):
+    path = _write(tmp_path, BAD)
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    problems = exc.value.problems
+    expected = {
+        "sede": "unknown key",
+        "experiment.trials": "expected int, got str 'many'",
+        "experiment.episods": "unknown key",
+        "task.name": "unknown task 'navigaton'",
+        "learner.alpha": "expected float, got str 'fast'",
+        "learner.gama": "unknown key",
+        "agent.batch_length": "expected int, got float 2.5",
+        "evidence[0].mask_aware": "expected bool, got str 'yes'",
+        "evidence[1].name": "unknown evidence 'polcy'",
+    }
+    for where, what in expected.items():
+        assert any(p.startswith(f"{where}:") and what in p for p in problems), (where, problems)
+    assert len(problems) == len(expected)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}: {len(expected)} problems")
+    assert "did you mean 'navigation'?" in msg
+    assert "did you mean 'episodes'?" in msg
+    assert "did you mean 'gamma'?" in msg
+    assert "did you mean 'seed'?" in msg
+
+
+def test_validator_errors_and_unknown_combinations_are_collected(tmp_path):
+    path = _write(tmp_path, textwrap.dedent("""
+        [experiment]
+        trials = 0
+        combinations = ["fast", "fast+slow"]
+
+        [agent]
+        threshold = 1.5
+
+        [task]
+        name = "navigation"
+    """))
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    problems = exc.value.problems
+    assert any(p.startswith("experiment:") and "trials must be >= 1" in p for p in problems)
+    assert any(p.startswith("agent:") and "threshold" in p for p in problems)
+    assert len(problems) == 2  # combinations are checked only once experiment is valid
+
+
+def test_unknown_combination_lists_the_valid_ones(tmp_path):
+    path = _write(tmp_path, textwrap.dedent("""
+        [experiment]
+        combinations = ["fast", "fast+slow"]
+        [task]
+        name = "navigation"
+    """))
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    (problem,) = exc.value.problems
+    assert problem.startswith("experiment.combinations: unknown combination 'fast+slow'")
+    assert "none, fast, open, fast+open" in problem
+
+
+def test_an_import_path_is_not_a_component_name(tmp_path):
+    path = _write(tmp_path, '[task]\nname = "capframe_plugins.tasks.navigation:NavigationTask"\n')
+    with pytest.raises(ConfigError, match="task.name: unknown task"):
+        load_config(path)
+
+
+def test_missing_task_and_invalid_toml(tmp_path):
+    with pytest.raises(ConfigError, match="task: missing"):
+        load_config(_write(tmp_path, "seed = 1\n"))
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(_write(tmp_path, "seed = = 1\n", "broken.toml"))
+    with pytest.raises(ConfigError, match="cannot read config"):
+        load_config(tmp_path / "absent.toml")
+    with pytest.raises(ConfigError, match="seed: expected a non-negative integer"):
+        load_config(_write(tmp_path, 'seed = -1\n[task]\nname = "navigation"\n', "s.toml"))
+
+
+def test_the_shipped_navigation_config_loads():
+    cfg = load_config(ROOT / "configs" / "navigation.toml")
+    assert cfg.seed == 0
+    assert cfg.experiment.trials == 30 and cfg.experiment.episodes == 1000
+    assert cfg.experiment.agents == ("rl", "rlc", "rlc-kexp")
+    assert cfg.experiment.plot_combinations == ("none", "open", "fast")
+    assert cfg.task.name == "navigation" and cfg.learner.name == "tabular-q"
+    assert cfg.learner.params.alpha == 0.1 and cfg.learner.params.gamma == 0.95
+    assert cfg.agent.prior == 0.8 and cfg.agent.threshold == 0.5 and cfg.agent.batch_length == 10
+    assert cfg.capability_model.name == "joint"
+    (ev,) = cfg.evidence
+    assert ev.name == "policy" and ev.params.mask_aware is False
+    assert ev.params.likelihood == "boltzmann" and ev.params.epsilon == 0.05
+
+
+def test_overrides_and_defaults(tmp_path):
+    path = _write(tmp_path, '[task]\nname = "navigation"\n', "min.toml")
+    cfg = load_config(path, overrides={"experiment.trials": 2, "agent.batch_length": 5})
+    assert cfg.experiment.trials == 2 and cfg.agent.batch_length == 5
+    assert cfg.learner.name == "tabular-q" and cfg.capability_model.name == "joint"
+    assert [e.name for e in cfg.evidence] == ["policy"]
+
+
+def test_cli_run_with_a_bad_config_exits_2(tmp_path):
+    path = _write(tmp_path, BAD)
+    out = tmp_path / "X"
+    result = CliRunner().invoke(main, ["run", str(path), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "error:" in result.stderr
+    assert "experiment.trials" in result.stderr and "task.name" in result.stderr
+    assert not out.exists()
+
+
+def test_cli_run_with_a_missing_config_exits_2(tmp_path):
+    result = CliRunner().invoke(main, ["run", str(tmp_path / "nope.toml"), "--out",
+                                       str(tmp_path / "X")])
+    assert result.exit_code == 2
+    assert "cannot read config" in result.stderr
+
+
+def test_cli_bad_override_exits_2(tmp_path):
+    path = _write(tmp_path, '[task]\nname = "navigation"\n', "ok.toml")
+    result = CliRunner().invoke(main, ["run", str(path), "--out", str(tmp_path / "X"),
+                                       "--set", "experiment.trials"])
+    assert result.exit_code == 2
+    assert "expected KEY=VALUE" in result.stderr

@@ -1,0 +1,178 @@
+"""Registry and plugin discovery."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import types
+
+import attrs
+import pytest
+
+import capframe
+from capframe.errors import ConfigError, PluginError, UnknownComponentError
+from capframe.plugins import build_registry
+from capframe.registry import ComponentSpec, Registry
+
+
+def _spec(name="thing", kind="task", provider="?", **kw) -> ComponentSpec:
+    return ComponentSpec(name=name, kind=kind, factory=lambda params, **k: (params, k),
+                         provider=provider, **kw)
+
+
+def _plugin_module(name: str, **hooks) -> types.ModuleType:
+    """An in-process plugin module whose hooks return the given lists."""
+    mod = types.ModuleType(name)
+    for hook, result in hooks.items():
+        def impl(_result=result):
+            return _result
+        impl.__name__ = hook
+        setattr(mod, hook, capframe.hookimpl(impl))
+    return mod
+
+
+def test_duplicate_name_names_both_providers():
+    reg = Registry()
+    reg.add(_spec(provider="dist-a 1.0 (entry point x = a.mod)"))
+    with pytest.raises(PluginError) as exc:
+        reg.add(_spec(provider="dist-b 2.3 (entry point y = b.mod)"))
+    msg = str(exc.value)
+    assert "'thing'" in msg
+    assert "dist-a 1.0 (entry point x = a.mod)" in msg
+    assert "dist-b 2.3 (entry point y = b.mod)" in msg
+
+
+def test_same_name_in_different_kinds_is_fine():
+    reg = Registry()
+    reg.add(_spec(kind="task"))
+    reg.add(_spec(kind="learner"))
+    assert reg.names("task") == ["thing"] and reg.names("learner") == ["thing"]
+
+
+def test_duplicate_with_a_builtin_plugin_names_both():
+    dup = _plugin_module("dup_plugin", capframe_register_tasks=[_spec(name="navigation")])
+    with pytest.raises(PluginError) as exc:
+        build_registry(extra_plugins=[dup])
+    msg = str(exc.value)
+    assert "'navigation'" in msg
+    assert "capframe_plugins.tasks.navigation" in msg  # the built-in provider
+    assert "in-process plugin 'dup_plugin'" in msg
+
+
+def test_unknown_name_suggests_the_closest():
+    reg = build_registry()
+    with pytest.raises(UnknownComponentError) as exc:
+        reg.get("task", "navigaton")
+    msg = str(exc.value)
+    assert "did you mean 'navigation'?" in msg
+    assert "registered task names: navigation" in msg
+    with pytest.raises(UnknownComponentError, match="did you mean 'tabular-q'"):
+        reg.get("learner", "tabular_q")
+    with pytest.raises(UnknownComponentError) as exc:
+        reg.get("task", "zzzzzz")
+    assert "did you mean" not in str(exc.value)
+    with pytest.raises(UnknownComponentError, match="unknown component kind 'tsk'"):
+        reg.get("tsk", "navigation")
+
+
+def test_builtin_components_are_discovered_with_their_provider():
+    reg = build_registry()
+    assert "navigation" in reg.names("task")
+    assert "tabular-q" in reg.names("learner")
+    assert "policy" in reg.names("evidence")
+    assert "joint" in reg.names("capability-model")
+    spec = reg.get("evidence", "policy")
+    assert "capframe" in spec.provider and "capframe_plugins.evidence.policy" in spec.provider
+
+
+@attrs.frozen
+class _EchoParams:
+    gain: float = 1.0
+
+
+class _EchoTask:
+    def __init__(self, params, capabilities=None):
+        self.params, self.capabilities = params, capabilities
+
+
+def test_extra_in_process_plugin_registers_new_task_and_evidence():
+    extra = _plugin_module(
+        "my_extra_plugin",
+        capframe_register_tasks=[ComponentSpec(name="echo", kind="task", factory=_EchoTask,
+                                               params=_EchoParams, description="test task")],
+        capframe_register_evidence_sources=[_spec(name="echo-evidence", kind="evidence")],
+    )
+    reg = build_registry(extra_plugins=[extra])
+    assert "echo" in reg.names("task") and "navigation" in reg.names("task")
+    assert "echo-evidence" in reg.names("evidence") and "policy" in reg.names("evidence")
+    spec = reg.get("task", "echo")
+    assert spec.provider == "in-process plugin 'my_extra_plugin'"
+    task = spec.build({"gain": 2.5}, capabilities="fast")
+    assert task.params == _EchoParams(gain=2.5) and task.capabilities == "fast"
+    assert spec.build().params == _EchoParams()
+    with pytest.raises(ConfigError, match="echo.gian: unknown key.*did you mean 'gain'"):
+        spec.build({"gian": 2.0})
+    with pytest.raises(ConfigError, match="echo.gain: expected float, got str"):
+        spec.build({"gain": "high"})
+    # the process-wide registry does not see it
+    assert "echo" not in build_registry().names("task")
+
+
+def test_hook_returning_a_non_list_is_a_plugin_error():
+    bad = _plugin_module("bad_plugin", capframe_register_learners=_spec(kind="learner"))
+    with pytest.raises(PluginError, match="bad_plugin.*must return a list"):
+        build_registry(extra_plugins=[bad])
+
+
+def test_hook_returning_the_wrong_kind_is_a_plugin_error():
+    bad = _plugin_module("bad_kind", capframe_register_learners=[_spec(kind="task")])
+    with pytest.raises(PluginError, match="bad_kind.*expected ComponentSpec\\(kind='learner'"):
+        build_registry(extra_plugins=[bad])
+
+
+def test_hook_that_raises_is_a_plugin_error_naming_the_provider():
+    mod = types.ModuleType("raising_plugin")
+
+    @capframe.hookimpl
+    def capframe_register_tasks():
+        raise RuntimeError("boom")
+
+    mod.capframe_register_tasks = capframe_register_tasks
+    with pytest.raises(PluginError, match="raising_plugin.*RuntimeError: boom"):
+        build_registry(extra_plugins=[mod])
+
+
+@pytest.mark.parametrize("kw", [{"name": "Bad Name"}, {"name": ""}, {"kind": "sensor"}])
+def test_component_spec_validation(kw):
+    with pytest.raises(ValueError):
+        _spec(**kw)
+
+
+DISCOVERY = textwrap.dedent("""
+    import sys
+
+    attempted = []
+
+    class Watch:
+        def find_spec(self, name, path=None, target=None):
+            if name.split('.')[0] in ('torch', 'matplotlib'):
+                attempted.append(name)
+            return None
+
+    sys.meta_path.insert(0, Watch())
+    import capframe.plugins
+    reg = capframe.plugins.get_registry()
+    assert reg.names('task'), 'no task discovered'
+    assert 'torch' not in sys.modules, 'torch imported'
+    assert not attempted, f'discovery tried to import {attempted}'
+    print('ok', len(reg.all()))
+""")
+
+
+def test_discovery_does_not_import_torch():
+    out = subprocess.run([sys.executable, "-c", DISCOVERY], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ok ")
+    assert int(out.stdout.split()[1]) >= 4
