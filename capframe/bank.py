@@ -44,6 +44,14 @@ class PolicyBank:
             self._stacked.flags.writeable = False
         return self._stacked
 
+    @property
+    def visits(self) -> np.ndarray | None:
+        """``(2**k, n_states)`` pre-training update counts per state, when every policy
+        records them (``.visits``), else ``None``."""
+        if all(hasattr(p, "visits") for p in self.policies):
+            return np.array([p.visits for p in self.policies])
+        return None
+
     def values(self, observations: Sequence) -> np.ndarray:
         """``(2**k, len(observations), n_actions)`` pre-trained action values."""
         table = self.tabular

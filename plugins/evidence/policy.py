@@ -7,6 +7,8 @@ action never zeroes a hypothesis:
 
 * ``boltzmann`` (default): ``pi* = (1 - epsilon) softmax(Q*/temperature) + epsilon/|A|``.
 * ``epsilon-greedy``: ``pi* = (1 - epsilon) [a in argmax Q*]/|argmax| + epsilon/|A|``.
+  With ``tolerance`` > 0 every action within ``tolerance`` of the best counts as greedy
+  (near-ties carry no evidence: only actions clearly worse under a combination do).
 
 Defaults: ``temperature = 1`` (in reward units: an action worth one step less is e times
 less likely) and ``epsilon = 0.05``.
@@ -29,7 +31,7 @@ import capframe
 from capframe.errors import ConfigError
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
-from capframe.validators import open_unit_interval, positive
+from capframe.validators import non_negative, open_unit_interval, positive
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
 
@@ -49,10 +51,18 @@ class PolicyEvidenceParams:
     """Boltzmann temperature, in reward units."""
     epsilon: float = attrs.field(default=0.05, validator=open_unit_interval)
     """Weight of the uniform mixture; keeps every action's probability above epsilon/|A|."""
+    tolerance: float = attrs.field(default=0.0, validator=non_negative)
+    """``epsilon-greedy`` only: actions within this many reward units of the best are all
+    greedy."""
     mask_aware: bool = False
     """Renormalise over the actions enabled at choice time (see module docstring)."""
     weight: float = attrs.field(default=1.0, validator=positive)
     """Tempering: the log-likelihood is multiplied by this."""
+    min_state_visits: int = attrs.field(default=0, validator=non_negative)
+    """Score a pair only where every pre-trained policy was updated at least this many
+    times in that state (tabular banks that record visits); elsewhere the pre-trained
+    values are partly initial values, and their Boltzmann policy is confidently arbitrary.
+    0 (default, the paper) scores every pair."""
 
 
 def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenceParams
@@ -71,7 +81,7 @@ def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenc
         core = e / e.sum(axis=-1, keepdims=True)
     else:
         qm = np.where(enabled, q, -np.inf)
-        best = (qm == qm.max(axis=-1, keepdims=True)) & enabled
+        best = (qm >= qm.max(axis=-1, keepdims=True) - p.tolerance) & enabled
         core = best / best.sum(axis=-1, keepdims=True)
     probs = (1.0 - p.epsilon) * core + p.epsilon / n
     with np.errstate(divide="ignore"):
@@ -86,12 +96,14 @@ class PolicyEvidence(EvidenceSource):
     def __init__(self, params: PolicyEvidenceParams | None = None):
         self.params = params or PolicyEvidenceParams()
         self._tables: dict[bytes, np.ndarray] = {}
+        self._reliable_states: np.ndarray | None = None
 
     def bind(self, context) -> None:
         if context.bank is None:
             raise ConfigError("the 'policy' evidence source needs a policy bank (pre-training)")
         super().bind(context)
         self._tables = {}
+        self._reliable_states = None
 
     def _table(self, mask: np.ndarray | None) -> np.ndarray | None:
         """For a tabular bank: ``log pi*`` for every state under one action mask, cached
@@ -107,10 +119,28 @@ class PolicyEvidence(EvidenceSource):
             self._tables[key] = t
         return t
 
+    def _reliable(self) -> np.ndarray | None:
+        if self._reliable_states is None and self.params.min_state_visits > 0:
+            visits = self.context.bank.visits
+            if visits is None:
+                raise ConfigError("policy evidence: min_state_visits needs a bank whose "
+                                  "policies record visit counts (tabular-q does)")
+            self._reliable_states = visits.min(axis=0) >= self.params.min_state_visits
+        return self._reliable_states
+
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         actions = batch.actions
         if self.context.bank.tabular is not None:
             states = np.asarray(batch.observations, dtype=np.intp)
+            reliable = self._reliable()
+            if reliable is not None:
+                keep = reliable[states]
+                if not keep.all():
+                    states, actions = states[keep], actions[keep]
+                    batch = EvidenceBatch(observations=states, actions=actions,
+                                          enabled=batch.enabled[keep], step=batch.step)
+                    if len(actions) == 0:
+                        return np.zeros(self.context.bank.space.n_combinations)
             if not self.params.mask_aware:
                 picked = self._table(None)[:, states, actions]
             else:

@@ -53,6 +53,8 @@ class TabularQ(Learner):
         self.gamma = self.params.gamma
         v = float(self.params.initial_value)
         self.q: list[list[float]] = [[v] * n_actions for _ in range(n_states)]
+        self.visits: list[int] = [0] * n_states
+        """Updates made in each state: how much the table knows there (saved with it)."""
         self._all = list(range(n_actions))
 
     def action_values(self, observation) -> np.ndarray:
@@ -86,6 +88,7 @@ class TabularQ(Learner):
                 m = max([nrow[a] for a in next_enabled])
             target = reward + self.gamma * m
         row[action] += self.alpha * (target - row[action])
+        self.visits[observation] += 1
 
     # -- parameters ---------------------------------------------------------------------
     @property
@@ -94,7 +97,7 @@ class TabularQ(Learner):
         return np.array(self.q, dtype=np.float64)
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        return {"q": self.table}
+        return {"q": self.table, "visits": np.array(self.visits, dtype=np.int64)}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         if "q" not in state:
@@ -105,11 +108,21 @@ class TabularQ(Learner):
             raise CheckpointError(f"Q-table shape: saved {q.shape}, expected {want}")
         if not np.all(np.isfinite(q)):
             raise CheckpointError("Q-table contains non-finite values")
+        visits = state.get("visits")
+        if visits is not None:
+            visits = np.asarray(visits)
+            if visits.shape != (self.n_states,):
+                raise CheckpointError(f"visit counts shape: saved {visits.shape}, "
+                                      f"expected ({self.n_states},)")
+            self.visits = [int(v) for v in visits]
+        else:
+            self.visits = [0] * self.n_states
         self.q = q.tolist()
 
     def copy(self) -> "TabularQ":
         new = TabularQ(self.n_states, self.n_actions, self.params)
         new.q = [row[:] for row in self.q]
+        new.visits = self.visits[:]
         return new
 
 
