@@ -58,13 +58,15 @@ class Session:
         self.contributions: list[dict[str, Any]] = []
         """With ``record_contributions``: per update and source, the step and its L vector."""
         self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
+        self._broadcast: dict[tuple[int, int], np.ndarray] = {}
         self._refresh_mask()
 
     @classmethod
     def from_task(cls, task, model: CapabilityModel, sources: Sequence[EvidenceSource] = (),
                   *, bank=None, **kwargs) -> "Session":
         ctx = EvidenceContext(capability_space=task.capability_space,
-                              n_actions=task.action_space.n, bank=bank, task=task)
+                              n_actions=task.action_space.n, bank=bank, task=task,
+                              requirements=task.requirement_matrix)
         return cls(task.capability_space, task.requirement_matrix, model, sources,
                    context=ctx, **kwargs)
 
@@ -122,7 +124,12 @@ class Session:
     def _mask_rows(self) -> np.ndarray:
         first = self._enabled[0]
         if isinstance(first, np.ndarray) and all(e is first for e in self._enabled):
-            return np.broadcast_to(first, (len(self._enabled), self.n_actions))
+            key = (id(first), len(self._enabled))
+            view = self._broadcast.get(key)
+            if view is None or view.base is None:
+                view = np.broadcast_to(first, (len(self._enabled), self.n_actions))
+                self._broadcast[key] = view
+            return view
         rows = []
         cache: dict[int, np.ndarray] = {}
         for e in self._enabled:
@@ -142,9 +149,9 @@ class Session:
         """Score the pending pairs now (even if fewer than ``l``) and update."""
         if not self._actions:
             return
-        batch = EvidenceBatch(observations=self._obs, actions=self._actions,
-                              enabled=self._mask_rows(),
-                              step=self.n_evidence - len(self._actions), extras=self._extras)
+        batch = EvidenceBatch(self._obs, np.array(self._actions, dtype=np.intp),
+                              self._mask_rows(), self.n_evidence - len(self._actions),
+                              self._extras)
         self._obs, self._actions, self._enabled, self._extras = [], [], [], []
         total = np.zeros(self.space.n_combinations)
         parts = []
@@ -170,9 +177,7 @@ class Session:
         if ll.shape != (n,):
             raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} returned "
                                 f"shape {ll.shape}, expected ({n},)")
-        with np.errstate(invalid="ignore", over="ignore"):
-            total = ll.sum()  # NaN or +inf anywhere shows in the sum (-inf alone is allowed)
-        if total != total or total == np.inf:
+        if not np.isfinite(ll).all():  # -inf alone is allowed
             if np.isnan(ll).any() or (ll == np.inf).any():
                 raise EvidenceError(f"evidence source {source!r} at step {self.n_evidence} "
                                     "returned NaN or +inf; the posterior is unchanged")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 from typing import Any
 
 import attrs
@@ -11,18 +12,32 @@ import numpy as np
 
 @attrs.frozen(eq=False)
 class EvidenceBatch:
-    """``l`` non-exploratory state-action pairs (paper Alg. 1), with what was enabled."""
+    """``l`` non-exploratory state-action pairs (paper Alg. 1), with what was enabled.
 
-    observations: tuple = attrs.field(converter=tuple)
+    Build one with :meth:`of` (which converts and checks); the session builds them directly.
+    """
+
+    observations: Sequence
     """The states in which the actions were chosen (state indices or observations)."""
-    actions: np.ndarray = attrs.field(converter=lambda a: np.asarray(a, dtype=np.intp))
-    """The chosen actions."""
-    enabled: np.ndarray = attrs.field(converter=lambda m: np.asarray(m, dtype=bool))
+    actions: np.ndarray
+    """The chosen actions (int array)."""
+    enabled: np.ndarray
     """``(l, n_actions)`` bool: the actions enabled when each choice was made."""
     step: int = 0
     """Evidence pairs used before this batch (the x-axis of the paper's Fig. 5)."""
-    extras: tuple = attrs.field(default=(), converter=tuple)
+    extras: Sequence = ()
     """Per-pair extra observations a source may use (e.g. what a detector sees)."""
+
+    @classmethod
+    def of(cls, observations, actions, enabled, step: int = 0, extras=()) -> "EvidenceBatch":
+        actions = np.asarray(actions, dtype=np.intp)
+        enabled = np.asarray(enabled, dtype=bool)
+        if actions.ndim != 1 or enabled.ndim != 2 or len(enabled) != len(actions) or \
+                len(observations) != len(actions):
+            raise ValueError(
+                f"an evidence batch needs l observations, l actions and an (l, n_actions) "
+                f"mask; got {len(observations)}, {actions.shape}, {enabled.shape}")
+        return cls(tuple(observations), actions, enabled, int(step), tuple(extras))
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -38,6 +53,8 @@ class EvidenceContext:
     bank: Any = None
     """The :class:`~capframe.bank.PolicyBank`, when one exists."""
     task: Any = None
+    requirements: Any = None
+    """``(n_actions, k)`` bool matrix of each action's required capabilities ``C(a)``."""
 
 
 class EvidenceSource(abc.ABC):

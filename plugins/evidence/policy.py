@@ -13,13 +13,18 @@ action never zeroes a hypothesis:
 Defaults: ``temperature = 1`` (in reward units: an action worth one step less is e times
 less likely) and ``epsilon = 0.05``.
 
-Two variants of the action set ``A``:
+Three variants (``variant``) of what a combination predicts once actions are masked:
 
-* ``mask_aware = false`` (the paper's, the reproduction setting): ``pi*`` over *all*
-  actions. Once an action is masked, the learner picks among fewer, and scoring that choice
-  against a policy that would have taken the masked action confirms the mask (DESIGN.md §1).
-* ``mask_aware = true``: ``pi*`` renormalised over the actions that were enabled when the
-  choice was made.
+* ``paper`` (the reproduction setting): ``pi*(. | s, c)`` over *all* actions. Once an
+  action is masked the learner picks among fewer, and scoring that choice against a policy
+  that would have taken the masked action confirms the mask (DESIGN.md §1).
+* ``renormalised``: ``pi*(. | s, c)`` renormalised over the actions enabled when the choice
+  was made.
+* ``masked-combination``: a robot that may not use the masked actions behaves, under
+  hypothesis ``c``, like the robot pre-trained for ``c`` without the masked capabilities;
+  the prediction is ``pi*(. | s, c & E)`` over the enabled actions, ``E`` being the
+  capabilities whose actions are all enabled. A masked capability then gets no evidence
+  either way (it is neither confirmed nor refuted by behaviour that cannot show it).
 """
 
 from __future__ import annotations
@@ -34,6 +39,12 @@ from capframe.registry import ComponentSpec
 from capframe.validators import non_negative, open_unit_interval, positive
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
+VARIANTS = ("paper", "renormalised", "masked-combination")
+
+
+def _variant(instance, attribute, value):
+    if value not in VARIANTS:
+        raise ValueError(f"variant must be one of {list(VARIANTS)}, got {value!r}")
 
 
 def _likelihood(instance, attribute, value):
@@ -54,8 +65,8 @@ class PolicyEvidenceParams:
     tolerance: float = attrs.field(default=0.0, validator=non_negative)
     """``epsilon-greedy`` only: actions within this many reward units of the best are all
     greedy."""
-    mask_aware: bool = False
-    """Renormalise over the actions enabled at choice time (see module docstring)."""
+    variant: str = attrs.field(default="paper", validator=_variant)
+    """``paper``, ``renormalised`` or ``masked-combination`` (see the module docstring)."""
     weight: float = attrs.field(default=1.0, validator=positive)
     """Tempering: the log-likelihood is multiplied by this."""
     min_state_visits: int = attrs.field(default=0, validator=non_negative)
@@ -128,37 +139,62 @@ class PolicyEvidence(EvidenceSource):
             self._reliable_states = visits.min(axis=0) >= self.params.min_state_visits
         return self._reliable_states
 
+    def _available(self, mask: np.ndarray) -> int:
+        """Bits of the capabilities whose actions are all enabled under ``mask``."""
+        req = self.context.requirements
+        if req is None:
+            raise ConfigError("policy evidence variant 'masked-combination' needs the task's "
+                              "action requirements in the evidence context")
+        blocked = (np.asarray(req, dtype=bool) & ~mask[:, None]).any(axis=0)
+        return sum(1 << j for j, b in enumerate(blocked) if not b)
+
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+        p = self.params
+        if p.variant == "paper" and p.min_state_visits == 0:
+            table = self._table(None)
+            if table is not None:  # the hot path: one gather and a sum
+                states = np.asarray(batch.observations, dtype=np.intp)
+                return p.weight * table[:, states, batch.actions].sum(axis=1)
+        bank = self.context.bank
+        n_comb = bank.space.n_combinations
         actions = batch.actions
-        if self.context.bank.tabular is not None:
-            states = np.asarray(batch.observations, dtype=np.intp)
+        enabled = batch.enabled
+        observations = batch.observations
+        tabular = bank.tabular is not None
+        if tabular:
+            observations = np.asarray(observations, dtype=np.intp)
             reliable = self._reliable()
             if reliable is not None:
-                keep = reliable[states]
+                keep = reliable[observations]
                 if not keep.all():
-                    states, actions = states[keep], actions[keep]
-                    batch = EvidenceBatch(observations=states, actions=actions,
-                                          enabled=batch.enabled[keep], step=batch.step)
+                    observations, actions, enabled = (observations[keep], actions[keep],
+                                                      enabled[keep])
                     if len(actions) == 0:
-                        return np.zeros(self.context.bank.space.n_combinations)
-            if not self.params.mask_aware:
-                picked = self._table(None)[:, states, actions]
+                        return np.zeros(n_comb)
+        variant = self.params.variant
+        if variant == "paper":
+            groups = [(None, np.arange(len(actions)))]
+        elif enabled.strides[0] == 0 or (enabled == enabled[0]).all():
+            groups = [(np.ascontiguousarray(enabled[0]), np.arange(len(actions)))]
+        else:
+            masks, inverse = np.unique(enabled, axis=0, return_inverse=True)
+            groups = [(m, np.flatnonzero(inverse.ravel() == i)) for i, m in enumerate(masks)]
+        combos = np.arange(n_comb)
+        total = np.zeros(n_comb)
+        for mask, rows in groups:
+            if tabular:
+                table = self._table(mask)  # (C, S, A)
+                picked = table[:, observations[rows], actions[rows]]  # (C, r)
             else:
-                enabled = batch.enabled
-                if enabled.strides[0] == 0 or (enabled == enabled[0]).all():
-                    picked = self._table(np.ascontiguousarray(enabled[0]))[:, states, actions]
-                    return self.params.weight * picked.sum(axis=1)
-                picked = np.empty((self.context.bank.space.n_combinations, len(actions)))
-                masks, inverse = np.unique(enabled, axis=0, return_inverse=True)
-                for m, mask in enumerate(masks):
-                    rows = np.flatnonzero(inverse.ravel() == m)
-                    picked[:, rows] = self._table(mask)[:, states[rows], actions[rows]]
-            return self.params.weight * picked.sum(axis=1)
-        q = self.context.bank.values(batch.observations)  # (C, l, A)
-        enabled = batch.enabled[None, :, :] if self.params.mask_aware else None
-        logp = policy_log_probs(q, enabled, self.params)
-        picked = logp[:, np.arange(len(actions)), actions]  # (C, l)
-        return self.params.weight * picked.sum(axis=1)
+                obs = [observations[i] for i in rows]
+                q = bank.values(obs)
+                logp = policy_log_probs(q, None if mask is None else mask[None, None, :],
+                                        self.params)
+                picked = logp[:, np.arange(len(rows)), actions[rows]]
+            if variant == "masked-combination":
+                picked = picked[combos & self._available(mask)]
+            total += picked.sum(axis=1)
+        return self.params.weight * total
 
 
 def _factory(params: PolicyEvidenceParams) -> PolicyEvidence:

@@ -6,6 +6,8 @@ space). Never multiplies raw probabilities, so long runs of evidence do not unde
 
 from __future__ import annotations
 
+import math
+
 import attrs
 import numpy as np
 
@@ -23,18 +25,38 @@ def logsumexp(x: np.ndarray) -> float:
     return float(m + np.log(np.exp(x - m).sum()))
 
 
+def _forgetting(instance, attribute, value):
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"forgetting must lie in [0, 1), got {value!r}")
+
+
 @attrs.frozen
 class JointParams:
-    """The joint model has no tunable parameters beyond the prior given by the session."""
+    """Parameters of the exact joint model (the prior comes from the agent's ``prior``)."""
+
+    forgetting: float = attrs.field(default=0.0, validator=_forgetting)
+    """Before each update the log posterior moves this fraction of the way back to the log
+    prior: ``log p <- (1 - f) log p + f log prior`` (a discounted, "power prior" Bayes).
+    0 (default) is the paper's exact Bayes. With f > 0 old evidence fades, so an estimate
+    made while the learner was still adapting can recover; the posterior's confidence is
+    bounded by about ``1/f`` batches of evidence."""
 
 
 class JointCapabilityModel(CapabilityModel):
     """Exact posterior over combinations. ``O(2**k)`` per update; fine to ``k = 16``."""
 
-    def __init__(self, space: CapabilitySpace, log_prior: np.ndarray | None = None):
+    def __init__(self, space: CapabilitySpace, log_prior: np.ndarray | None = None,
+                 forgetting: float = 0.0):
+        if not 0.0 <= forgetting < 1.0:
+            raise EvidenceError(f"forgetting must lie in [0, 1), got {forgetting!r}")
+        self.forgetting = float(forgetting)
         self.space = space
         self._prior = self._normalise(self._check_prior(log_prior))
         self._log = self._prior.copy()
+        self._any_ruled_out = bool(np.isneginf(self._log).any())
+        self._small = space.n_combinations <= 64
+        self._log_list = self._log.tolist()
+        self._prior_list = self._prior.tolist()
         self._marg: np.ndarray | None = None
         self._bits = space.bits
 
@@ -57,29 +79,74 @@ class JointCapabilityModel(CapabilityModel):
         if log_prior is not None:
             self._prior = self._normalise(self._check_prior(log_prior))
         self._log = self._prior.copy()
+        self._any_ruled_out = bool(np.isneginf(self._log).any())
+        self._log_list = self._log.tolist()
+        self._prior_list = self._prior.tolist()
         self._marg = None
 
+    def _update_small(self, ll: list[float]) -> bool:
+        """Pure-Python update for small ``2**k`` with finite evidence and a finite belief
+        (numpy's per-call overhead dominates on a handful of floats). False: not applicable."""
+        if self._any_ruled_out:
+            return False
+        for v in ll:
+            if not -1e300 < v < 1e300:  # NaN, inf, or huge: take the careful path
+                return False
+        f = self.forgetting
+        m_ll = max(ll)
+        if f > 0.0:
+            g = 1.0 - f
+            new = [g * b + f * p + (v - m_ll) for b, p, v in zip(self._log_list, self._prior_list, ll)]
+        else:
+            new = [b + (v - m_ll) for b, v in zip(self._log_list, ll)]
+        m = max(new)
+        z = m + math.log(math.fsum(math.exp(x - m) for x in new))
+        if not z > -math.inf:
+            return False
+        self._log_list = [x - z for x in new]
+        self._log = np.array(self._log_list)
+        self._marg = None
+        return True
+
     def update(self, log_likelihood: np.ndarray) -> None:
+        if self._small and isinstance(log_likelihood, np.ndarray) and \
+                log_likelihood.shape == self._log.shape:
+            if self._update_small(log_likelihood.tolist()):
+                return
         ll = np.asarray(log_likelihood, dtype=np.float64)
         n = self.space.n_combinations
         if ll.shape != (n,):
             raise EvidenceError(f"log-likelihood has shape {ll.shape}, expected ({n},)")
-        with np.errstate(invalid="ignore", over="ignore"):
-            total = ll.sum()  # NaN or +inf anywhere shows here (inf - inf gives NaN)
-        if (total != total or total == np.inf) and (np.isnan(ll).any() or (ll == np.inf).any()):
-            raise EvidenceError("log-likelihood contains NaN or +inf; only finite values and "
-                                "-inf (ruled out) are valid")
-        # shift L by its finite max first: a huge common offset (1e17, 1e300) would
-        # otherwise swamp the log-sum-exp correction and leave the posterior unnormalised
-        finite = ll[np.isfinite(ll)]
-        if finite.size:
-            ll = ll - finite.max()
-        new = self._log + ll
-        z = logsumexp(new)
-        if not np.isfinite(z):
+        finite = np.isfinite(ll)
+        if finite.all():  # the common case: one check, then shift by the max
+            ll = ll - ll.max()
+        else:
+            if np.isnan(ll).any() or (ll == np.inf).any():
+                raise EvidenceError("log-likelihood contains NaN or +inf; only finite values "
+                                    "and -inf (ruled out) are valid")
+            # shift L by its finite max: a huge common offset (1e17, 1e300) would otherwise
+            # swamp the log-sum-exp correction and leave the posterior unnormalised
+            if finite.any():
+                ll = ll - ll[finite].max()
+        base = self._log
+        if self.forgetting > 0.0:
+            # fade towards the prior; -inf entries (ruled out) stay ruled out
+            if self._any_ruled_out:
+                faded = (1.0 - self.forgetting) * np.where(np.isneginf(base), 0.0, base) \
+                    + self.forgetting * np.where(np.isneginf(self._prior), 0.0, self._prior)
+                base = np.where(np.isneginf(base), -np.inf, faded)
+            else:
+                base = (1.0 - self.forgetting) * base + self.forgetting * self._prior
+        new = base + ll
+        m = new.max()
+        z = m + np.log(np.exp(new - m).sum()) if m > -np.inf else m
+        if not z > -np.inf:
             raise EvidenceError("this evidence rules out every combination that the current "
                                 "belief allows; the belief is unchanged")
         self._log = new - z
+        self._log_list = self._log.tolist()
+        self._any_ruled_out = bool(np.isneginf(self._log).any()) if not finite.all() or \
+            self._any_ruled_out else False
         self._marg = None
 
     @property
@@ -94,7 +161,7 @@ class JointCapabilityModel(CapabilityModel):
 
 
 def _factory(params: JointParams, space: CapabilitySpace, log_prior=None) -> JointCapabilityModel:
-    return JointCapabilityModel(space, log_prior)
+    return JointCapabilityModel(space, log_prior, forgetting=params.forgetting)
 
 
 @capframe.hookimpl

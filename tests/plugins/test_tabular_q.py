@@ -178,15 +178,28 @@ def test_action_values_and_batch():
 def test_state_dict_round_trip_and_is_a_copy():
     lr = _learner()
     state = lr.state_dict()
-    assert set(state) == {"q"} and state["q"].shape == (3, 3)
+    assert set(state) == {"q", "visits"} and state["q"].shape == (3, 3)
     assert state["q"].dtype == np.float64
+    assert state["visits"].shape == (3,) and state["visits"].dtype == np.int64
     state["q"][0, 0] = 99.0
     assert lr.table[0, 0] == 1.0  # the dict is a copy
     other = TabularQ(3, 3)
     other.load_state_dict(lr.state_dict())
     assert np.array_equal(other.table, lr.table)
+    assert other.visits == lr.visits
     other.update(0, 0, 5.0, 0, True, False)
     assert lr.table[0, 0] == 1.0  # independent after loading
+    assert other.visits[0] == lr.visits[0] + 1  # each update in a state is counted
+
+
+def test_visit_counts_survive_copy_and_a_wrong_shape_is_refused():
+    lr = TabularQ(3, 2)
+    for _ in range(4):
+        lr.update(1, 0, 1.0, 2, False, False)
+    assert lr.visits == [0, 4, 0]
+    assert lr.copy().visits == [0, 4, 0]
+    with pytest.raises(CheckpointError, match=r"saved \(2,\), expected \(3,\)"):
+        TabularQ(3, 2).load_state_dict({"q": lr.table, "visits": np.zeros(2, np.int64)})
 
 
 def test_load_state_dict_shape_mismatch_names_both_shapes():

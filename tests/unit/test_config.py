@@ -36,7 +36,7 @@ BAD = textwrap.dedent("""
 
     [[evidence]]
     name = "policy"
-    mask_aware = "yes"          # wrong type
+    variant = 7                 # wrong type
 
     [[evidence]]
     name = "polcy"              # unknown component name
@@ -62,7 +62,7 @@ def test_every_problem_is_reported_at_once_with_its_dotted_path(tmp_path):
         "learner.alpha": "expected float, got str 'fast'",
         "learner.gama": "unknown key",
         "agent.batch_length": "expected int, got float 2.5",
-        "evidence[0].mask_aware": "expected bool, got str 'yes'",
+        "evidence[0].variant": "expected str, got int 7",
         "evidence[1].name": "unknown evidence 'polcy'",
     }
     for where, what in expected.items():
@@ -138,7 +138,7 @@ def test_the_shipped_navigation_config_loads():
     assert cfg.agent.prior == 0.8 and cfg.agent.threshold == 0.5 and cfg.agent.batch_length == 10
     assert cfg.capability_model.name == "joint"
     (ev,) = cfg.evidence
-    assert ev.name == "policy" and ev.params.mask_aware is False
+    assert ev.name == "policy" and ev.params.variant == "paper"
     assert ev.params.likelihood == "boltzmann" and ev.params.epsilon == 0.05
 
 

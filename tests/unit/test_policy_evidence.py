@@ -212,14 +212,14 @@ def test_eq4_equals_sum_of_log_pi_by_hand(bank_cls, likelihood):
     bank = _bank(bank_cls)
     assert (bank.tabular is None) == (bank_cls is _NoTable)
     src = _source(bank, likelihood=likelihood, temperature=0.7, epsilon=0.1)
-    batch = EvidenceBatch(observations=STATES, actions=CHOSEN,
+    batch = EvidenceBatch.of(observations=STATES, actions=CHOSEN,
                           enabled=np.ones((5, 3), dtype=bool))
     np.testing.assert_allclose(src.log_likelihood(batch),
                                _by_hand(likelihood, temperature=0.7, epsilon=0.1), rtol=1e-12)
 
 
 def test_eq4_weight_tempers_the_log_likelihood():
-    batch = EvidenceBatch(observations=STATES, actions=CHOSEN,
+    batch = EvidenceBatch.of(observations=STATES, actions=CHOSEN,
                           enabled=np.ones((5, 3), dtype=bool))
     full = _source(_bank()).log_likelihood(batch)
     half = _source(_bank(), weight=0.5).log_likelihood(batch)
@@ -234,9 +234,9 @@ MIXED = [[True, True, True], [True, False, True], [True, True, False], [True, Fa
 @pytest.mark.parametrize("bank_cls", [TabularQ, _NoTable], ids=["tabular", "generic"])
 @pytest.mark.parametrize("likelihood", LIKELIHOODS)
 def test_eq4_mask_aware_with_mixed_masks_by_hand(bank_cls, likelihood):
-    src = _source(_bank(bank_cls), likelihood=likelihood, mask_aware=True)
+    src = _source(_bank(bank_cls), likelihood=likelihood, variant="renormalised")
     actions = [0, 2, 1, 0, 0]  # each enabled in its own row
-    batch = EvidenceBatch(observations=STATES, actions=actions, enabled=np.array(MIXED))
+    batch = EvidenceBatch.of(observations=STATES, actions=actions, enabled=np.array(MIXED))
     expected = []
     for c in range(4):
         expected.append(sum(math.log(ref_probs(Q[c][s], MIXED[t], likelihood)[a])
@@ -247,10 +247,10 @@ def test_eq4_mask_aware_with_mixed_masks_by_hand(bank_cls, likelihood):
 @pytest.mark.parametrize("likelihood", LIKELIHOODS)
 def test_eq4_mask_aware_with_one_shared_mask_by_hand(likelihood):
     mask = [True, False, True]
-    src = _source(_bank(), likelihood=likelihood, mask_aware=True)
+    src = _source(_bank(), likelihood=likelihood, variant="renormalised")
     actions = [0, 2, 2, 0, 0]
     enabled = np.broadcast_to(np.array(mask), (5, 3))  # stride-0 rows, as Session sends them
-    batch = EvidenceBatch(observations=STATES, actions=actions, enabled=enabled)
+    batch = EvidenceBatch.of(observations=STATES, actions=actions, enabled=enabled)
     expected = [sum(math.log(ref_probs(Q[c][s], mask, likelihood)[a])
                     for s, a in zip(STATES, actions)) for c in range(4)]
     np.testing.assert_allclose(src.log_likelihood(batch), expected, rtol=1e-12)
@@ -264,9 +264,9 @@ def test_paper_and_mask_aware_differ_when_a_masked_action_was_preferred(likeliho
     bank = _bank()
     state, action = 1, 0          # Q[fast][1] prefers action 1 (fast), masked
     enabled = np.array([[True, False, True]])
-    batch = EvidenceBatch(observations=[state], actions=[action], enabled=enabled)
+    batch = EvidenceBatch.of(observations=[state], actions=[action], enabled=enabled)
     paper = _source(bank, likelihood=likelihood).log_likelihood(batch)
-    aware = _source(bank, likelihood=likelihood, mask_aware=True).log_likelihood(batch)
+    aware = _source(bank, likelihood=likelihood, variant="renormalised").log_likelihood(batch)
     fast = 1
     assert aware[fast] > paper[fast] + 0.1
     np.testing.assert_allclose(paper[fast], math.log(ref_probs(Q[fast][state], None,
@@ -278,10 +278,10 @@ def test_paper_and_mask_aware_differ_when_a_masked_action_was_preferred(likeliho
 
 
 def test_paper_and_mask_aware_agree_when_everything_is_enabled():
-    batch = EvidenceBatch(observations=STATES, actions=CHOSEN,
+    batch = EvidenceBatch.of(observations=STATES, actions=CHOSEN,
                           enabled=np.ones((5, 3), dtype=bool))
     np.testing.assert_allclose(_source(_bank()).log_likelihood(batch),
-                               _source(_bank(), mask_aware=True).log_likelihood(batch),
+                               _source(_bank(), variant="renormalised").log_likelihood(batch),
                                rtol=1e-12)
 
 
