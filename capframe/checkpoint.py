@@ -20,6 +20,8 @@ import numpy as np
 from capframe.errors import CheckpointError
 
 FORMAT = "capframe-arrays/1"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def _sha256(path: Path) -> str:
@@ -40,6 +42,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual file mode
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -116,11 +116,10 @@ def _init_worker(cfg, bank_path):
 
 
 def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int
-            ) -> tuple[list[tuple], list[tuple]]:
-    """All agents on one trial of one combination. Returns (returns rows, estimate rows)."""
+            ) -> dict[str, tuple[list[float], list[tuple[int, tuple[float, ...]]]]]:
+    """All agents on one trial of one combination: agent -> (returns, estimates)."""
     space = bank.space
-    cname = space.combination_name(combo)
-    returns_rows, estimate_rows = [], []
+    results = {}
     for agent in cfg.experiment.agents:
         agent_idx = AGENTS.index(agent)
         task = make_task(cfg, capabilities=combo)
@@ -139,18 +138,40 @@ def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int
                                         batch_length=a.batch_length)
         res = run_online(task, learner, session, bank, cfg.agent, cfg.experiment.episodes, rng,
                          guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every)
-        returns_rows.extend((agent, trial, cname, ep, g) for ep, g in enumerate(res.returns))
-        for step, marg in res.estimates:
-            for name, m in zip(space.names, marg):
-                estimate_rows.append((agent, trial, cname, step, name, m))
-    return returns_rows, estimate_rows
+        results[agent] = (res.returns, res.estimates)
+    return results
+
+
+def _job_rows(results, trial: int, cname: str, names) -> tuple[list[tuple], list[tuple]]:
+    ret, est = [], []
+    for agent, (returns, estimates) in results.items():
+        ret.extend((agent, trial, cname, ep, g) for ep, g in enumerate(returns))
+        for step, marg in estimates:
+            est.extend((agent, trial, cname, step, n, m) for n, m in zip(names, marg))
+    return ret, est
+
+
+def _read_part(part: Path, names) -> dict:
+    """A finished part back into :func:`run_job`'s shape (for ``--resume``)."""
+    results: dict = {}
+    for agent, _trial, _combo, _ep, g in _read_csv(part.with_suffix(".returns.csv")):
+        results.setdefault(agent, ([], []))[0].append(float(g))
+    index = {n: j for j, n in enumerate(names)}
+    cells: dict = {}
+    for agent, _trial, _combo, step, cap, p in _read_csv(part.with_suffix(".estimates.csv")):
+        cells.setdefault((agent, int(step)), [0.0] * len(names))[index[cap]] = float(p)
+    for (agent, step), marg in cells.items():
+        results.setdefault(agent, ([], []))[1].append((step, tuple(marg)))
+    return results
 
 
 def _trial_job(args):
     trial, combo, part = args
-    rows = run_job(_WORKER["cfg"], _WORKER["bank"], trial, combo)
+    cfg, bank = _WORKER["cfg"], _WORKER["bank"]
+    results = run_job(cfg, bank, trial, combo)
+    rows = _job_rows(results, trial, bank.space.combination_name(combo), bank.space.names)
     _write_part(part, rows)
-    return trial, combo
+    return trial, combo, results
 
 
 def _csv_bytes(header, rows) -> bytes:
@@ -228,43 +249,60 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     n_total = cfg.experiment.trials * len(combos)
     log(f"running {len(jobs)} of {n_total} jobs ({len(cfg.experiment.agents)} agents each) "
         f"on {workers} worker(s)")
+    done: dict[tuple[int, int], dict] = {}
     if workers <= 1 or len(jobs) <= 1:
         _init_worker(cfg, bank_file)
         for j in jobs:
-            _trial_job(j)
+            trial, combo, results = _trial_job(j)
+            done[(trial, combo)] = results
     else:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_init_worker,
                                  initargs=(cfg, bank_file)) as ex:
-            for _ in ex.map(_trial_job, jobs, chunksize=1):
-                pass
+            for trial, combo, results in ex.map(_trial_job, jobs, chunksize=1):
+                done[(trial, combo)] = results
     t_online = time.perf_counter() - t1
 
-    # -- merge, in a fixed order -------------------------------------------------------
-    returns_rows, estimate_rows = [], []
+    # -- merge, in a fixed order: agent, trial, combination, episode -----------------------
+    names = bank.space.names
+    returns: dict = {}
+    estimates: dict = {}
     for trial in range(cfg.experiment.trials):
         for combo in combos:
-            part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
-            returns_rows.extend(_read_csv(part.with_suffix(".returns.csv")))
-            estimate_rows.extend(_read_csv(part.with_suffix(".estimates.csv")))
-    order = {a: i for i, a in enumerate(AGENTS)}
-    returns_rows.sort(key=lambda r: (order[r[0]], int(r[1]), r[2], int(r[3])))
-    estimate_rows.sort(key=lambda r: (order[r[0]], int(r[1]), r[2], int(r[3])))
+            results = done.get((trial, combo))
+            if results is None:  # finished before an interruption
+                part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
+                results = _read_part(part, names)
+            cname = bank.space.combination_name(combo)
+            for agent, (ret, est) in results.items():
+                returns.setdefault(agent, {})[(trial, cname)] = ret
+                if est:
+                    estimates.setdefault(agent, {})[(trial, cname)] = est
+    agents = [a for a in AGENTS if a in returns]
+    returns_rows = [(a, t, c, ep, g) for a in agents for (t, c), ret in returns[a].items()
+                    for ep, g in enumerate(ret)]
+    estimate_rows = [(a, t, c, step, n, m) for a in agents for (t, c), est in
+                     estimates.get(a, {}).items() for step, marg in est
+                     for n, m in zip(names, marg)]
     atomic_write_bytes(out / "returns.csv", _csv_bytes(RETURNS_HEADER, returns_rows))
     atomic_write_bytes(out / "estimates.csv", _csv_bytes(ESTIMATES_HEADER, estimate_rows))
 
     from capframe.results import summarise
 
-    summary = summarise(out, cfg, bank.space)
-    wall = time.perf_counter() - t_start
-    summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
-                              "online": round(t_online, 2), "workers": workers}
-    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
-    atomic_write_bytes(out / "manifest.json", json.dumps(
-        manifest(cfg, bank, workers, digest), indent=2, default=str).encode())
+    summary = summarise(out, cfg, bank.space, returns, estimates)
+    t_plots = 0.0
     if plots:
         from capframe.plotting import plot_all
 
-        plot_all(out, cfg, bank.space)
+        t2 = time.perf_counter()
+        plot_all(out, cfg, bank.space, returns, estimates)
+        t_plots = time.perf_counter() - t2
+    wall = time.perf_counter() - t_start
+    summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
+                              "online": round(t_online, 2), "plots": round(t_plots, 2),
+                              "workers": workers}
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    atomic_write_bytes(out / "manifest.json", json.dumps(
+        manifest(cfg, bank, workers, digest), indent=2, default=str).encode())
     log(f"done in {wall:.1f} s (pre-training {t_pretrain:.1f} s, online {t_online:.1f} s)")
     return summary
 

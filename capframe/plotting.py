@@ -22,9 +22,9 @@ def _plt():
     return plt
 
 
-def plot_returns(out: Path, early: int, title: str = "") -> Path:
+def plot_returns(out: Path, early: int, title: str = "", data=None) -> Path:
     plt = _plt()
-    data = read_returns(out)
+    data = read_returns(out) if data is None else data
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for agent in AGENTS:
         if agent not in data:
@@ -50,10 +50,10 @@ def plot_returns(out: Path, early: int, title: str = "") -> Path:
     return path
 
 
-def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | None = None
-                   ) -> Path | None:
+def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | None = None,
+                   data=None) -> Path | None:
     plt = _plt()
-    est = read_estimates(out)
+    est = read_estimates(out, space.names) if data is None else data
     agents = [a for a in AGENTS if a in est]
     if not agents or not combos:
         return None
@@ -63,11 +63,11 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
         for j, combo in enumerate(combos):
             ax = axes[i][j]
             runs = [v for (t, c), v in sorted(est[agent].items()) if c == combo]
-            for name in space.names:
+            for j, name in enumerate(space.names):
                 by_step: dict[int, list[float]] = {}
-                for caps in runs:
-                    for s, p in caps[name]:
-                        by_step.setdefault(s, []).append(p)
+                for seq in runs:
+                    for s, marg in seq:
+                        by_step.setdefault(s, []).append(marg[j])
                 steps = np.array(sorted(by_step))
                 if max_step is not None:
                     steps = steps[steps <= max_step]
@@ -88,12 +88,12 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
     return path
 
 
-def plot_all(out: Path, cfg, space) -> list[Path]:
+def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
     combos = list(cfg.experiment.plot_combinations) or [
         n for n in space.combination_names if n != space.combination_name(space.n_combinations - 1)
     ]
-    paths = [plot_returns(out, cfg.experiment.early_episodes, cfg.task.name)]
-    p = plot_estimates(out, space, combos, cfg.agent.threshold)
+    paths = [plot_returns(out, cfg.experiment.early_episodes, cfg.task.name, returns)]
+    p = plot_estimates(out, space, combos, cfg.agent.threshold, data=estimates)
     if p:
         paths.append(p)
     return paths

@@ -39,12 +39,17 @@ Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
   back to 0; waiting takes no extra step). Time limit ``max_steps`` (``truncated``).
 * Each door is open at the start of an episode with P = 0.1.
 * Observation: ``[x, y, perceived distance, door 1 open, door 2 open]`` (float32), the
-  perceived distance being the true one plus Gaussian noise (mu = 0, sigma = 0.05).
+  perceived distance being the true one plus Gaussian noise (mu = 0, sigma = 0.05). The
+  noise is drawn by inversion, ``sigma * Phi^-1(u)`` with one uniform ``u`` per step, so
+  the discrete fast path can round it by comparing ``u`` with precomputed quantiles
+  instead of computing the normal deviate (same stream, same distribution, exact).
 * Discretisation (:meth:`NavigationTask.discretize`) for tabular learners: cell (42) x
   rounded perceived distance clipped to 0..2 (3) x door states (4) = 504 states.
 """
 
 from __future__ import annotations
+
+from statistics import NormalDist
 
 import attrs
 import gymnasium as gym
@@ -163,7 +168,14 @@ class NavigationTask(Task):
         self.cell = START[1] * WIDTH + START[0]
         self.door_bits = 0
         self.distance = 0
-        self.perceived = 0.0
+        self._u = 0.5  # the uniform behind the current perceived-distance noise
+        sigma = self.params.distance_noise
+        # noise < -k+0.5 or >= k-0.5 moves the rounded distance by k: u-quantiles per k
+        if sigma > 0:
+            nd = NormalDist(0.0, sigma)
+            self._shift = [(nd.cdf(k - 0.5), k) for k in range(1, N_DIST + 1)]
+        else:
+            self._shift = []
         self.t = 0
 
     @property
@@ -179,14 +191,36 @@ class NavigationTask(Task):
         return (bool(self.door_bits & 1), bool(self.door_bits & 2))
 
     # -- core dynamics ------------------------------------------------------------------
+    @property
+    def perceived(self) -> float:
+        """The perceived distance: true distance plus ``sigma * Phi^-1(u)``."""
+        sigma = self.params.distance_noise
+        if sigma <= 0:
+            return float(self.distance)
+        u = min(max(self._u, 1e-300), 1.0 - 1e-16)
+        return self.distance + NormalDist(0.0, sigma).inv_cdf(u)
+
+    def _bucket(self) -> int:
+        """Rounded perceived distance (half up) clipped to 0..N_DIST-1, from ``u`` alone:
+        the noise is >= k - 0.5 iff ``u >= Phi((k - 0.5) / sigma)``, and < -(k - 0.5) iff
+        ``u < 1 - Phi((k - 0.5) / sigma)``."""
+        u = self._u
+        shift = 0
+        for q, k in self._shift:  # increasing k; stops at the first band u is inside
+            if u >= q:
+                shift = k
+            elif u < 1.0 - q:
+                shift = -k
+            else:
+                break
+        d = self.distance + shift
+        return 0 if d < 0 else (N_DIST - 1 if d >= N_DIST else d)
+
     def _state_index(self) -> int:
-        d = int(self.perceived + 0.5)  # rounded (half up), clipped to 0..N_DIST-1
-        d = 0 if d < 0 else (N_DIST - 1 if d >= N_DIST else d)
-        return (self.cell * N_DIST + d) * 4 + self.door_bits
+        return (self.cell * N_DIST + self._bucket()) * 4 + self.door_bits
 
     def _perceive(self) -> None:
-        sigma = self.params.distance_noise
-        self.perceived = self.distance + (self._rng.gauss(0.0, sigma) if sigma > 0 else 0.0)
+        self._u = self._rng.random()
 
     def reset_index(self, *, seed: int | None = None) -> int:
         rng = self._begin_episode(seed)
@@ -225,10 +259,11 @@ class NavigationTask(Task):
         if terminated:
             reward += p.goal_reward
         truncated = not terminated and self.t >= p.max_steps
-        sigma = p.distance_noise
-        self.perceived = self.distance + (rng.gauss(0.0, sigma) if sigma > 0 else 0.0)
-        d = int(self.perceived + 0.5)
-        d = 0 if d < 0 else (2 if d > 2 else d)
+        self._u = u = rng.random()
+        d = self.distance
+        shift = self._shift
+        if d > 2 or (shift and (u >= shift[0][0] or u < 1.0 - shift[0][0])):
+            d = self._bucket()  # |noise| >= 0.5 moves the rounding (never at sigma = 0.05)
         return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
 
     # -- gymnasium side -----------------------------------------------------------------
