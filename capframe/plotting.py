@@ -63,21 +63,24 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
         for j, combo in enumerate(combos):
             ax = axes[i][j]
             runs = [v for (t, c), v in sorted(est[agent].items()) if c == combo]
+            # up to the last step every trial reached, so each point averages all trials
+            horizon = min(seq[-1][0] for seq in runs) if runs else 0
+            if max_step is not None:
+                horizon = min(horizon, max_step)
             for j, name in enumerate(space.names):
                 by_step: dict[int, list[float]] = {}
                 for seq in runs:
                     for s, marg in seq:
                         by_step.setdefault(s, []).append(marg[j])
                 steps = np.array(sorted(by_step))
-                if max_step is not None:
-                    steps = steps[steps <= max_step]
-                # average over the trials still updating at that step
+                steps = steps[steps <= horizon]
                 m = np.array([np.mean(by_step[s]) for s in steps])
                 ax.plot(steps, m, label=f"P({name})")
+            ax.set_xscale("symlog", linthresh=100)  # early steps readable, whole run shown
             ax.axhline(threshold, color="k", ls=":", lw=1)
             ax.set_ylim(-0.02, 1.02)
             ax.set_title(f"{agent}, person: {combo} (n = {len(runs)})")
-            ax.set_xlabel("state-action pairs used as evidence")
+            ax.set_xlabel("state-action pairs used as evidence (linear to 100, then log)")
             ax.set_ylabel("mean marginal")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)

@@ -71,7 +71,8 @@ class PolicyEvidenceParams:
     """Tempering: the log-likelihood is multiplied by this."""
     min_state_visits: int = attrs.field(default=0, validator=non_negative)
     """Score a pair only where every pre-trained policy was updated at least this many
-    times in that state (tabular banks that record visits); elsewhere the pre-trained
+    times in that state (policies that record ``visits`` per discrete state, as tabular-q
+    does; other banks are refused with a ConfigError); elsewhere the pre-trained
     values are partly initial values, and their Boltzmann policy is confidently arbitrary.
     0 (default, the paper) scores every pair."""
 
@@ -161,16 +162,17 @@ class PolicyEvidence(EvidenceSource):
         enabled = batch.enabled
         observations = batch.observations
         tabular = bank.tabular is not None
+        reliable = self._reliable()  # raises if min_state_visits > 0 and no visit counts
+        if reliable is not None:
+            observations = np.asarray(observations, dtype=np.intp)
+            keep = reliable[observations]
+            if not keep.all():
+                observations, actions, enabled = (observations[keep], actions[keep],
+                                                  enabled[keep])
+                if len(actions) == 0:
+                    return np.zeros(n_comb)
         if tabular:
             observations = np.asarray(observations, dtype=np.intp)
-            reliable = self._reliable()
-            if reliable is not None:
-                keep = reliable[observations]
-                if not keep.all():
-                    observations, actions, enabled = (observations[keep], actions[keep],
-                                                      enabled[keep])
-                    if len(actions) == 0:
-                        return np.zeros(n_comb)
         variant = self.params.variant
         if variant == "paper":
             groups = [(None, np.arange(len(actions)))]

@@ -100,10 +100,13 @@ class JointCapabilityModel(CapabilityModel):
         else:
             new = [b + (v - m_ll) for b, v in zip(self._log_list, ll)]
         m = max(new)
-        z = m + math.log(math.fsum(math.exp(x - m) for x in new))
-        if not z > -math.inf:
+        if not m > -math.inf:
             return False
-        self._log_list = [x - z for x in new]
+        # subtract the max first, then the (small, exact) log-sum: m + log(...) would lose
+        # the log-sum when |m| is huge (1e17) and leave the posterior unnormalised
+        shifted = [x - m for x in new]
+        lse = math.log(math.fsum(math.exp(x) for x in shifted))
+        self._log_list = [x - lse for x in shifted]
         self._log = np.array(self._log_list)
         self._marg = None
         return True
@@ -139,11 +142,11 @@ class JointCapabilityModel(CapabilityModel):
                 base = (1.0 - self.forgetting) * base + self.forgetting * self._prior
         new = base + ll
         m = new.max()
-        z = m + np.log(np.exp(new - m).sum()) if m > -np.inf else m
-        if not z > -np.inf:
+        if not m > -np.inf:
             raise EvidenceError("this evidence rules out every combination that the current "
                                 "belief allows; the belief is unchanged")
-        self._log = new - z
+        shifted = new - m  # max first, then the small log-sum (exact even for |m| ~ 1e17)
+        self._log = shifted - np.log(np.exp(shifted).sum())
         self._log_list = self._log.tolist()
         self._any_ruled_out = bool(np.isneginf(self._log).any()) if not finite.all() or \
             self._any_ruled_out else False
