@@ -171,9 +171,9 @@ class NavigationTask(Task):
         self._u = 0.5  # the uniform behind the current perceived-distance noise
         sigma = self.params.distance_noise
         # noise < -k+0.5 or >= k-0.5 moves the rounded distance by k: u-quantiles per k
+        self._normal = NormalDist(0.0, sigma) if sigma > 0 else None
         if sigma > 0:
-            nd = NormalDist(0.0, sigma)
-            self._shift = [(nd.cdf(k - 0.5), k) for k in range(1, N_DIST + 1)]
+            self._shift = [(self._normal.cdf(k - 0.5), k) for k in range(1, N_DIST + 1)]
         else:
             self._shift = []
         self.t = 0
@@ -194,11 +194,10 @@ class NavigationTask(Task):
     @property
     def perceived(self) -> float:
         """The perceived distance: true distance plus ``sigma * Phi^-1(u)``."""
-        sigma = self.params.distance_noise
-        if sigma <= 0:
+        if self._normal is None:
             return float(self.distance)
         u = min(max(self._u, 1e-300), 1.0 - 1e-16)
-        return self.distance + NormalDist(0.0, sigma).inv_cdf(u)
+        return self.distance + self._normal.inv_cdf(u)
 
     def _bucket(self) -> int:
         """Rounded perceived distance (half up) clipped to 0..N_DIST-1, from ``u`` alone:
