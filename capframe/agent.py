@@ -25,6 +25,12 @@ from capframe.session import Session
 from capframe.validators import at_least_one, non_negative, open_unit_interval, unit_interval
 
 AGENTS = ("rl", "rlc", "rlc-kexp")
+
+
+def _epsilon_final(instance, attribute, value):
+    if value != -1.0 and not 0.0 <= value <= 1.0:
+        raise ValueError(f"epsilon_final must be -1 (constant epsilon) or lie in [0, 1], "
+                         f"got {value!r}")
 INITS = ("random", "all-capable")
 
 
@@ -34,7 +40,7 @@ class AgentParams:
 
     epsilon: float = attrs.field(default=0.4, validator=unit_interval)
     """Exploration rate of epsilon-greedy."""
-    epsilon_final: float = attrs.field(default=-1.0)
+    epsilon_final: float = attrs.field(default=-1.0, validator=_epsilon_final)
     """If in [0, 1]: epsilon decays linearly to this over ``epsilon_decay_episodes``; the
     default (-1) keeps epsilon constant, as in the paper."""
     epsilon_decay_episodes: int = attrs.field(default=0, validator=non_negative)
@@ -54,6 +60,11 @@ class AgentParams:
     state this many times online: only actions of the *improved* policy, not ones inherited
     from the initial value function. 0 (default) is the paper's Alg. 1: every
     non-exploratory pair counts. Needs hashable observations (a discrete state index)."""
+
+    def __attrs_post_init__(self):
+        if (self.epsilon_final != -1.0) != (self.epsilon_decay_episodes > 0):
+            raise ValueError("epsilon_final and epsilon_decay_episodes go together: set both "
+                             "(linear decay) or neither (constant epsilon, the paper)")
 
     def epsilon_at(self, episode: int) -> float:
         if 0.0 <= self.epsilon_final <= 1.0 and self.epsilon_decay_episodes > 0:
@@ -133,6 +144,10 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
         returns.append(g)
         if on_episode is not None:
             on_episode(ep, g)
+    if session is not None and estimates[-1][0] != session.n_evidence and \
+            session.n_updates and updates % record_every:
+        # with record_every > 1 the last update may be unrecorded: keep the final estimate
+        estimates.append((session.n_evidence, tuple(float(m) for m in session.marginals)))
     return OnlineResult(returns, estimates, total_steps)
 
 

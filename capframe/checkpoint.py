@@ -24,6 +24,11 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    return _sha256(Path(path))
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -63,7 +63,7 @@ def _load(config: str, overrides: tuple[str, ...]):
 @main.command()
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
-              help="Bank file to write (default: bank.npz beside the config's name).")
+              help="Bank file to write (default: CONFIG-STEM.bank.npz in the current folder).")
 @click.option("--workers", type=int, default=None, help="Worker processes.")
 @click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
 def pretrain(config: str, out: str | None, workers: int | None, overrides) -> None:

@@ -189,10 +189,45 @@ def load_config(path: str | Path, registry: Registry | None = None,
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", source=str(path)) from None
+    problems = []
     for dotted, value in (overrides or {}).items():
-        *parents, last = dotted.split(".")
-        node = data
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[last] = value
+        problem = _apply_override(data, dotted, value)
+        if problem:
+            problems.append(problem)
+    if problems:
+        raise ConfigError(problems, source=f"{path} (--set)")
     return config_from_mapping(data, registry, source=str(path))
+
+
+def _apply_override(data: dict, dotted: str, value: Any) -> str | None:
+    """Set ``a.b.c = value``; ``evidence.0.temperature`` (or ``evidence.temperature`` when
+    there is one source) reaches into the ``[[evidence]]`` array. Returns a problem or None."""
+    *parents, last = dotted.split(".")
+    node: Any = data
+    walked = []
+    for p in parents:
+        walked.append(p)
+        if isinstance(node, list):
+            if p.isdigit() and int(p) < len(node):
+                node = node[int(p)]
+                continue
+            return (f"--set {dotted}: {'.'.join(walked[:-1])} is an array of {len(node)} "
+                    f"table(s); index it with 0..{len(node) - 1}, e.g. "
+                    f"{'.'.join(walked[:-1])}.0.{last}")
+        if not isinstance(node, dict):
+            return f"--set {dotted}: {'.'.join(walked[:-1])} is not a table"
+        if p not in node:
+            if p == "evidence":
+                node[p] = [{"name": "policy"}]
+            else:
+                node[p] = {}
+        node = node[p]
+        if p == "evidence" and isinstance(node, list) and len(node) == 1 and \
+                len(walked) == len(parents):
+            node = node[0]  # evidence.key with a single source
+    if isinstance(node, list):
+        return f"--set {dotted}: {'.'.join(parents)} is an array; index it"
+    if not isinstance(node, dict):
+        return f"--set {dotted}: {'.'.join(parents)} is not a table"
+    node[last] = value
+    return None

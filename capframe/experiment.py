@@ -25,7 +25,7 @@ import attrs
 from capframe import seeding
 from capframe.agent import AGENTS, pretrain_policy, run_online
 from capframe.bank import PolicyBank
-from capframe.checkpoint import atomic_write_bytes
+from capframe.checkpoint import atomic_write_bytes, sha256_file
 from capframe.config import ExperimentConfig
 from capframe.errors import CheckpointError, ConfigError
 from capframe.session import Session
@@ -55,8 +55,12 @@ def combinations(cfg: ExperimentConfig, space) -> list[int]:
 
 
 def bank_meta(cfg: ExperimentConfig) -> dict[str, Any]:
+    """What a bank must match to be used by ``cfg``: the task and its parameters, and the
+    learner with its parameters (pre-training uses the config's learner; a bank trained with
+    another gamma has Q-values on another scale, which changes the policy likelihood)."""
     return {"task": cfg.task.name, "task_params": attrs.asdict(cfg.task.params),
-            "learner_name": cfg.learner.name}
+            "learner_name": cfg.learner.name,
+            "learner_params": attrs.asdict(cfg.learner.params)}
 
 
 # ------------------------------------------------------------------------------------------
@@ -208,20 +212,21 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots."""
     out = Path(out)
     t_start = time.perf_counter()
-    workers = workers if workers is not None else (cfg.experiment.workers or os.cpu_count() or 1)
+    workers = workers if workers is not None else cfg.experiment.workers
+    workers = workers or os.cpu_count() or 1  # 0: one per CPU, everywhere
     digest = config_digest(cfg)
-    state_file = out / "parts" / "config.sha256"
+    parts = out / "parts"
+    state_file = parts / "config.sha256"
+    bank_state = parts / "bank.sha256"
     if resume:
         if not state_file.is_file():
             raise ConfigError(f"--resume: {out} holds no interrupted run (no {state_file})")
         if state_file.read_text().strip() != digest:
             raise ConfigError(f"--resume: {out} was started with a different config or seed; "
                               "use another --out or drop --resume")
-    elif (out / "parts").exists() and any((out / "parts").iterdir()):
+    elif parts.exists() and any(p.suffix == ".csv" for p in parts.iterdir()):
         raise ConfigError(f"{out} already holds a run; pass --resume to finish it or choose "
                           "another --out")
-    (out / "parts").mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(state_file, digest.encode())
 
     # -- the policy bank ---------------------------------------------------------------
     t0 = time.perf_counter()
@@ -234,6 +239,14 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         bank.save(bank_file)
         log(f"pre-trained {bank.space.n_combinations + 1} policies in "
             f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
+    bank_digest = sha256_file(bank_file)
+    if resume and bank_state.is_file() and bank_state.read_text().strip() != bank_digest:
+        raise ConfigError(f"--resume: {out} was started with another policy bank than "
+                          f"{bank_file}; pass the same --bank (or none) as the first run")
+    # only now, with config and bank known good, does the folder become a run
+    parts.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(state_file, digest.encode())
+    atomic_write_bytes(bank_state, bank_digest.encode())
     t_pretrain = time.perf_counter() - t0
 
     # -- online trials -----------------------------------------------------------------

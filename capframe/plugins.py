@@ -101,7 +101,7 @@ def build_registry(extra_plugins=()) -> Registry:
         for impl in caller.get_hookimpls():
             provider = providers.get(id(impl.plugin), impl.plugin_name)
             try:
-                specs = getattr(impl.plugin, hook_name)()
+                specs = impl.function()
             except Exception as exc:
                 raise PluginError(f"{provider}: {hook_name}() raised {type(exc).__name__}: {exc}") from exc
             if not isinstance(specs, (list, tuple)):

@@ -176,4 +176,12 @@ def parse_attrs(cls: type, mapping: Mapping[str, Any], path: str) -> Any:
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        # report every field that fails its own validator, each with its dotted path
+        problems = []
+        for f in attrs.fields(cls):
+            if f.name in kwargs and f.validator is not None:
+                try:
+                    f.validator(None, f, kwargs[f.name])
+                except (TypeError, ValueError) as field_exc:
+                    problems.append(f"{path}.{f.name}: {field_exc}")
+        raise ConfigError(problems or [f"{path}: {exc}"]) from None

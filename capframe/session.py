@@ -40,6 +40,7 @@ class Session:
             raise ConfigError(f"requirements must be (n_actions, {space.k}), "
                               f"got {self.requirements.shape}")
         self.n_actions = self.requirements.shape[0]
+
         self.model = model
         self.sources = list(sources)
         self.threshold = float(threshold)
@@ -105,7 +106,8 @@ class Session:
                 enabled: Sequence[int] | np.ndarray | None = None, extra: Any = None) -> bool:
         """Record one step (Alg. 1 lines 4-13). Exploratory actions are ignored. ``enabled``:
         the actions enabled at choice time (indices or a bool mask; default: the current
-        mask). Returns True when this pair completed a batch and the estimate changed."""
+        mask; copied, so the caller may reuse its list). Returns True when this pair
+        completed a batch and the posterior was updated."""
         if exploratory:
             return False
         self._obs.append(observation)
@@ -113,13 +115,21 @@ class Session:
         if enabled is None or enabled is self.enabled_actions:
             self._enabled.append(self.enabled_mask)  # shared, read-only bool row
         else:
-            self._enabled.append(enabled)
+            self._enabled.append(self._as_row(enabled))
         self._extras.append(extra)
         self.n_evidence += 1
         if len(self._actions) >= self.batch_length:
             self.flush()
             return True
         return False
+
+    def _as_row(self, enabled) -> np.ndarray:
+        arr = np.asarray(enabled)
+        if arr.dtype == bool:
+            return arr.copy()
+        row = np.zeros(self.n_actions, dtype=bool)
+        row[arr.astype(np.intp)] = True
+        return row
 
     def _mask_rows(self) -> np.ndarray:
         first = self._enabled[0]

@@ -50,6 +50,11 @@ class Task(gym.Env, abc.ABC):
         self.requirement_matrix = self.capability_space.requirement_matrix(
             self.action_requirements
         )
+        if not any(len(r) == 0 for r in self.action_requirements):
+            raise TypeError(
+                f"{type(self).__name__}: every action requires some capability, so the mask "
+                "could disable all of them; declare at least one action that requires none "
+                "(a fallback the robot can always take)")
         self.action_space = gym.spaces.Discrete(len(self.action_names))
         self._rng: random.Random | None = None
         self._fixed: int | None = None

@@ -91,8 +91,8 @@ def test_validator_errors_and_unknown_combinations_are_collected(tmp_path):
     with pytest.raises(ConfigError) as exc:
         load_config(path)
     problems = exc.value.problems
-    assert any(p.startswith("experiment:") and "trials must be >= 1" in p for p in problems)
-    assert any(p.startswith("agent:") and "threshold" in p for p in problems)
+    assert any(p.startswith("experiment.trials:") and "trials must be >= 1" in p for p in problems)
+    assert any(p.startswith("agent.threshold:") and "threshold" in p for p in problems)
     assert len(problems) == 2  # combinations are checked only once experiment is valid
 
 
@@ -173,3 +173,27 @@ def test_cli_bad_override_exits_2(tmp_path):
                                        "--set", "experiment.trials"])
     assert result.exit_code == 2
     assert "expected KEY=VALUE" in result.stderr
+
+
+def test_set_reaches_into_the_evidence_array_and_reports_bad_parents(tmp_path):
+    from capframe.config import load_config as load
+
+    path = Path(__file__).resolve().parents[2] / "configs" / "navigation-quick.toml"
+    cfg = load(path, overrides={"evidence.temperature": 1.5, "evidence.0.epsilon": 0.2})
+    (ev,) = cfg.evidence
+    assert ev.params.temperature == 1.5 and ev.params.epsilon == 0.2
+    with pytest.raises(ConfigError) as exc:
+        load(path, overrides={"seed.x": 1, "evidence.3.a": 1})
+    text = str(exc.value)
+    assert "--set seed.x: seed is not a table" in text
+    assert "--set evidence.3.a: evidence is an array of 1 table(s); index it with 0..0" in text
+
+
+def test_range_errors_are_reported_per_field(tmp_path):
+    path = _write(tmp_path, '[task]\nname = "navigation"\n[agent]\nk = -1\nprior = 1.0\n')
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert exc.value.problems == [
+        "agent.k: k must lie in [0, 1], got -1",
+        "agent.prior: prior must lie strictly between 0 and 1, got 1.0",
+    ]
