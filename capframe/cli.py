@@ -145,16 +145,32 @@ def plot(out) -> None:
 
 
 @main.command()
-@click.argument("kind", type=click.Choice(["task"]))
+@click.argument("kind", type=click.Choice(["task", "learner", "evidence", "capability-model"]))
 @click.argument("name")
-def check(kind, name) -> None:
-    """Run the conformance checks on a registered component (tasks for now)."""
+@click.option("--task", "task_name", default="navigation", show_default=True,
+              help="For evidence sources: the task (and a small pre-trained bank) to score on.")
+def check(kind, name, task_name) -> None:
+    """Run the conformance kit (capframe.testing) on a registered component."""
+    from capframe import testing
     from capframe.plugins import get_registry
-    from capframe.testing import check_task
 
     try:
-        spec = get_registry().get(kind, name)
-        report = check_task(spec)
+        reg = get_registry()
+        spec = reg.get(kind, name)
+        if kind == "task":
+            report = testing.check_task(spec)
+        elif kind == "learner":
+            report = testing.check_learner(spec)
+        elif kind == "capability-model":
+            report = testing.check_capability_model(spec)
+        else:
+            from capframe.config import config_from_mapping
+            from capframe.experiment import pretrain as do_pretrain
+
+            cfg = config_from_mapping({"task": {"name": task_name},
+                                       "pretrain": {"episodes": 200}}, reg)
+            report = testing.check_evidence_source(spec, reg.get("task", task_name),
+                                                   do_pretrain(cfg, workers=1))
     except CapframeError as exc:
         _fail(exc)
     except AssertionError as exc:

@@ -57,7 +57,8 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
             env.reset(), clone.reset()
     done.append("a pickle round trip keeps behaviour")
 
-    env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
+    assert env.discretize(obs) == info["state_index"], "discretize(reset obs) != state index"
     a_rng = np.random.default_rng(seed)
     for _ in range(200):
         a = int(a_rng.integers(env.action_space.n))
@@ -65,7 +66,8 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
         assert env.discretize(obs) == info["state_index"], "discretize(obs) != state index"
         assert 0 <= info["state_index"] < env.n_discrete_states, "state index out of range"
         if te or tr:
-            env.reset()
+            obs, info = env.reset()
+            assert env.discretize(obs) == info["state_index"], "discretize(reset obs) differs"
     done.append("discretize(observation) agrees with the fast path")
 
     total = 0.0
@@ -78,4 +80,195 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
             env.reset_index()
     assert np.isfinite(total)
     done.append(f"{n_steps} random steps stay finite")
+    return done
+
+
+# ------------------------------------------------------------------------------------------
+# a trivial task for learner checks
+# ------------------------------------------------------------------------------------------
+
+
+def _chain_task_class():
+    import gymnasium as gym
+
+    from capframe.interfaces import Task
+
+    class ChainTask(Task):
+        """States 0..n-1 in a row; ``right`` moves on, ``left`` back; +1 on reaching the end.
+        One capability ``help`` that no action needs (a learner check has no person)."""
+
+        capability_names = ("help",)
+        action_names = ("left", "right")
+        action_requirements = ((), ())
+
+        def __init__(self, capabilities=None, n: int = 6, max_steps: int = 40):
+            self.n, self.max_steps = n, max_steps
+            self.n_discrete_states = n
+            super().__init__(capabilities)
+            self.observation_space = gym.spaces.Box(0, n - 1, shape=(1,), dtype=np.float32)
+            self.pos = self.t = 0
+
+        def reset_index(self, *, seed=None):
+            self._begin_episode(seed)
+            self.pos = self.t = 0
+            return 0
+
+        def step_index(self, action):
+            self.pos = max(0, self.pos - 1) if action == 0 else self.pos + 1
+            self.t += 1
+            done = self.pos == self.n - 1
+            return self.pos, (1.0 if done else 0.0), done, (not done and self.t >= self.max_steps)
+
+        def observation(self):
+            return np.array([self.pos], dtype=np.float32)
+
+        def discretize(self, observation):
+            return int(observation[0])
+
+    return ChainTask
+
+
+def _train(learner, task, episodes: int, seed: int, epsilon: float = 1.0) -> None:
+    import random
+
+    rng = random.Random(seed)
+    n = task.action_space.n
+    task.reset_index(seed=seed)
+    for _ in range(episodes):
+        s = task.reset_index()
+        while True:
+            a = int(rng.random() * n) if rng.random() < epsilon else learner.greedy_action(s)
+            s2, r, te, tr = task.step_index(a)
+            learner.update(s, a, r, s2, te, tr)
+            if te or tr:
+                break
+            s = s2
+
+
+def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
+    """Check a registered learner on a trivial chain: it solves it, is deterministic under a
+    seed, survives a save/load round trip (after perturbing its parameters) with equal
+    parameters and equal actions, gives finite action values, and honours ``enabled``."""
+    import tempfile
+    from pathlib import Path
+
+    done = []
+    chain = _chain_task_class()(capabilities=0)
+    states = range(chain.n - 1)
+
+    def make():
+        return spec.factory(spec.params(), task=chain)
+
+    a = make()
+    _train(a, chain, episodes, seed)
+    greedy = [a.greedy_action(s) for s in states]
+    assert greedy == [1] * len(greedy), f"greedy actions on the chain {greedy}, expected all 1"
+    done.append("solves a trivial chain task")
+
+    b = make()
+    _train(b, _chain_task_class()(capabilities=0), episodes, seed)
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa), \
+        "two runs with one seed gave different parameters"
+    done.append("deterministic under a seed")
+
+    rng = np.random.default_rng(seed)
+    perturbed = {k: (v + rng.normal(size=v.shape)) if np.issubdtype(v.dtype, np.floating)
+                 else v for k, v in sa.items()}
+    a.load_state_dict(perturbed)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "learner.npz"
+        a.save(path)
+        c = make()
+        c.load(path)
+    sc = c.state_dict()
+    assert all(np.array_equal(sc[k], perturbed[k]) for k in perturbed), \
+        "save/load changed the parameters"
+    assert [c.greedy_action(s) for s in states] == [a.greedy_action(s) for s in states], \
+        "save/load changed the actions"
+    done.append("save/load round trip keeps parameters and actions")
+
+    for s in states:
+        v = np.asarray(a.action_values(s), dtype=float)
+        assert v.shape == (chain.action_space.n,) and np.all(np.isfinite(v)), \
+            f"action values at {s}: {v}"
+        assert a.greedy_action(s, [0]) == 0, "greedy_action ignored the enabled set"
+    done.append("finite action values; greedy choice only among enabled actions")
+    return done
+
+
+def check_capability_model(spec, seed: int = 0) -> list[str]:
+    """Check a registered capability model: it sums to one, agrees with brute-force Bayes for
+    small k, and the order of independent evidence does not matter."""
+    import itertools
+    import math
+
+    from capframe.capabilities import CapabilitySpace
+
+    done = []
+    rng = np.random.default_rng(seed)
+    for k in (1, 2, 3):
+        space = CapabilitySpace(tuple(f"c{j}" for j in range(k)))
+        prior = space.independent_log_prior(0.8)
+        lls = [rng.normal(scale=3.0, size=space.n_combinations) for _ in range(4)]
+        model = spec.factory(spec.params(), space=space, log_prior=prior)
+        for ll in lls:
+            model.update(ll)
+        p = model.probabilities
+        assert math.isclose(p.sum(), 1.0, abs_tol=1e-9), f"k={k}: probabilities sum to {p.sum()}"
+        brute = []
+        for i, bits in enumerate(itertools.product((0, 1), repeat=k)):
+            idx = sum(b << j for j, b in enumerate(reversed(bits)))
+            w = math.prod(0.8 if idx >> j & 1 else 0.2 for j in range(k))
+            brute.append((idx, w * math.exp(sum(ll[idx] for ll in lls))))
+        z = sum(w for _, w in brute)
+        want = np.zeros(space.n_combinations)
+        for idx, w in brute:
+            want[idx] = w / z
+        params = getattr(spec.params(), "forgetting", 0.0)
+        if not params:
+            assert np.allclose(p, want, atol=1e-9), f"k={k}: {p} differs from Bayes {want}"
+        marg = model.marginals
+        assert np.allclose(marg, p @ space.bits, atol=1e-9), "marginals != probabilities @ bits"
+        other = spec.factory(spec.params(), space=space, log_prior=prior)
+        for ll in reversed(lls):
+            other.update(ll)
+        if not params:
+            assert np.allclose(other.probabilities, p, atol=1e-9), "evidence order mattered"
+    done.append("sums to one; equals brute-force Bayes for k = 1..3; order-independent")
+    return done
+
+
+def check_evidence_source(spec, task_spec, bank, seed: int = 0) -> list[str]:
+    """Check a registered evidence source on a task and bank: one finite (or -inf) value per
+    combination, deterministic, and a constant shift of its output leaves the posterior
+    unchanged."""
+    from capframe.interfaces import EvidenceBatch, EvidenceContext
+    from capframe_plugins.models.joint import JointCapabilityModel
+
+    done = []
+    task = task_spec.factory(task_spec.params())
+    src = spec.factory(spec.params())
+    src.bind(EvidenceContext(capability_space=task.capability_space,
+                             n_actions=task.action_space.n, bank=bank, task=task,
+                             requirements=task.requirement_matrix))
+    rng = np.random.default_rng(seed)
+    states = rng.integers(task.n_discrete_states, size=10).tolist()
+    actions = rng.integers(task.action_space.n, size=10)
+    batch = EvidenceBatch.of(states, actions, np.ones((10, task.action_space.n), bool))
+    ll = np.asarray(src.log_likelihood(batch), dtype=float)
+    n = task.capability_space.n_combinations
+    assert ll.shape == (n,), f"log-likelihood shape {ll.shape}, expected ({n},)"
+    assert not np.isnan(ll).any() and not (ll == np.inf).any(), f"NaN or +inf in {ll}"
+    done.append("one finite value (or -inf) per combination")
+    again = np.asarray(src.log_likelihood(batch), dtype=float)
+    assert np.array_equal(ll, again), "the same batch scored twice gave different values"
+    done.append("deterministic")
+    space = task.capability_space
+    a = JointCapabilityModel(space, space.independent_log_prior(0.8))
+    b = JointCapabilityModel(space, space.independent_log_prior(0.8))
+    a.update(ll)
+    b.update(ll + 123.0)
+    assert np.allclose(a.probabilities, b.probabilities, atol=1e-12), "a constant shift mattered"
+    done.append("unchanged in effect by a constant shift")
     return done

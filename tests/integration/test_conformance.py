@@ -1,0 +1,79 @@
+"""Every registered component passes its conformance kit (capframe.testing)."""
+
+from __future__ import annotations
+
+import pytest
+
+from capframe.config import load_config
+from capframe.experiment import pretrain
+from capframe.plugins import get_registry
+from capframe.testing import (
+    check_capability_model,
+    check_evidence_source,
+    check_learner,
+    check_task,
+)
+from pathlib import Path
+
+REG = get_registry()
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name", REG.names("task"))
+def test_every_task_passes_the_task_kit(name):
+    assert len(check_task(REG.get("task", name))) >= 6
+
+
+@pytest.mark.parametrize("name", REG.names("learner"))
+def test_every_learner_passes_the_learner_kit(name):
+    assert len(check_learner(REG.get("learner", name))) == 4
+
+
+@pytest.mark.parametrize("name", REG.names("capability-model"))
+def test_every_capability_model_passes_its_kit(name):
+    assert len(check_capability_model(REG.get("capability-model", name))) == 1
+
+
+@pytest.fixture(scope="module")
+def bank():
+    cfg = load_config(ROOT / "configs" / "navigation-quick.toml",
+                      overrides={"pretrain.episodes": 200})
+    return pretrain(cfg, workers=1)
+
+
+@pytest.mark.parametrize("name", REG.names("evidence"))
+def test_every_evidence_source_passes_its_kit(name, bank):
+    spec = REG.get("evidence", name)
+    assert len(check_evidence_source(spec, REG.get("task", "navigation"), bank)) == 3
+
+
+def test_the_learner_kit_catches_a_learner_that_ignores_enabled():
+    import attrs
+
+    from capframe_plugins.learners.tabular_q import TabularQ
+
+    class Careless(TabularQ):
+        def greedy_action(self, observation, enabled=None):
+            return super().greedy_action(observation, None)
+
+    spec = attrs.evolve(REG.get("learner", "tabular-q"),
+                        factory=lambda params, task: Careless(task.n_discrete_states,
+                                                              task.action_space.n, params))
+    with pytest.raises(AssertionError, match="enabled"):
+        check_learner(spec)
+
+
+def test_the_model_kit_catches_a_model_that_is_not_bayes():
+    import attrs
+    import numpy as np
+
+    from capframe_plugins.models.joint import JointCapabilityModel
+
+    class Halved(JointCapabilityModel):
+        def update(self, log_likelihood):
+            super().update(np.asarray(log_likelihood) * 0.5)
+
+    spec = attrs.evolve(REG.get("capability-model", "joint"),
+                        factory=lambda params, space, log_prior=None: Halved(space, log_prior))
+    with pytest.raises(AssertionError, match="Bayes"):
+        check_capability_model(spec)
