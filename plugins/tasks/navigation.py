@@ -129,8 +129,11 @@ class NavigationTask(Task):
         super().__init__(capabilities)
         self.render_mode = render_mode
         self.observation_space = gym.spaces.Box(
-            low=np.array([0, 0, -np.inf, 0, 0], dtype=np.float32),
-            high=np.array([WIDTH - 1, HEIGHT - 1, np.inf, 1, 1], dtype=np.float32),
+            # the noise is sigma * Phi^-1(u) with u clamped to [1e-300, 1 - 1e-16]: |noise|
+            # stays below 38 sigma, and the true distance is 0 or 1 after every step
+            low=np.array([0, 0, -40 * self.params.distance_noise, 0, 0], dtype=np.float32),
+            high=np.array([WIDTH - 1, HEIGHT - 1, 1 + 40 * self.params.distance_noise, 1, 1],
+                          dtype=np.float32),
             dtype=np.float32,
         )
         # Precomputed move table: (cell, door bits, action) -> (cell, units moved); the
