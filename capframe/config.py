@@ -14,18 +14,13 @@ import attrs
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
 from capframe.errors import ConfigError, UnknownComponentError
 from capframe.registry import ComponentSpec, Registry, attrs_problems, parse_attrs
-from capframe.validators import at_least_one, non_negative
+from capframe.validators import at_least_one, non_negative, one_of
 
 
 def _agents(instance, attribute, value):
     bad = [a for a in value if a not in AGENTS]
     if bad or not value:
         raise ValueError(f"agents {bad or value!r} invalid; choose from {list(AGENTS)}")
-
-
-def _init(instance, attribute, value):
-    if value not in INITS:
-        raise ValueError(f"init must be one of {list(INITS)}, got {value!r}")
 
 
 @attrs.frozen
@@ -40,7 +35,7 @@ class ExperimentParams:
     """Which of rl, rlc, rlc-kexp to run."""
     combinations: tuple[str, ...] = attrs.field(default=(), converter=tuple)
     """The persons' combinations (names like ``fast+open``/``none``); empty: all ``2**k``."""
-    init: str = attrs.field(default="random", validator=_init)
+    init: str = attrs.field(default="random", validator=one_of(INITS))
     """Initial value function: ``random`` (paper Fig. 2b) or ``all-capable`` (Fig. 2a)."""
     workers: int = attrs.field(default=0, validator=non_negative)
     """Worker processes (0: one per CPU). Results do not depend on it."""

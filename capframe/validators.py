@@ -32,3 +32,14 @@ def non_negative(instance, attribute, value):
     """Zero or more."""
     if value < 0:
         raise ValueError(f"{attribute.name} must be >= 0, got {value!r}")
+
+
+def one_of(choices):
+    """A validator accepting only the given values; the message lists them."""
+    choices = tuple(choices)
+
+    def check(instance, attribute, value):
+        if value not in choices:
+            raise ValueError(f"{attribute.name} must be one of {list(choices)}, got {value!r}")
+
+    return check

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import pickle
 
+import gymnasium as gym
 import numpy as np
+
+from capframe.interfaces import Task
 
 
 def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
@@ -88,44 +91,38 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
 # ------------------------------------------------------------------------------------------
 
 
-def _chain_task_class():
-    import gymnasium as gym
+class ChainTask(Task):
+    """States ``0..n-1`` in a row, starting at 0; ``right`` moves on, ``left`` back (0 stays
+    at 0); reward 1 on reaching ``n-1`` (terminal), else 0; ``truncated`` after ``max_steps``.
+    One capability ``help`` that no action needs. A trivial task for learner checks."""
 
-    from capframe.interfaces import Task
+    capability_names = ("help",)
+    action_names = ("left", "right")
+    action_requirements = ((), ())
 
-    class ChainTask(Task):
-        """States 0..n-1 in a row; ``right`` moves on, ``left`` back; +1 on reaching the end.
-        One capability ``help`` that no action needs (a learner check has no person)."""
+    def __init__(self, capabilities=None, n: int = 6, max_steps: int = 40):
+        self.n, self.max_steps = n, max_steps
+        self.n_discrete_states = n
+        super().__init__(capabilities)
+        self.observation_space = gym.spaces.Discrete(n)
+        self.pos = self.t = 0
 
-        capability_names = ("help",)
-        action_names = ("left", "right")
-        action_requirements = ((), ())
+    def reset_index(self, *, seed=None):
+        self._begin_episode(seed)
+        self.pos = self.t = 0
+        return 0
 
-        def __init__(self, capabilities=None, n: int = 6, max_steps: int = 40):
-            self.n, self.max_steps = n, max_steps
-            self.n_discrete_states = n
-            super().__init__(capabilities)
-            self.observation_space = gym.spaces.Box(0, n - 1, shape=(1,), dtype=np.float32)
-            self.pos = self.t = 0
+    def step_index(self, action):
+        self.pos = max(0, self.pos - 1) if action == 0 else min(self.n - 1, self.pos + 1)
+        self.t += 1
+        done = self.pos == self.n - 1
+        return self.pos, (1.0 if done else 0.0), done, (not done and self.t >= self.max_steps)
 
-        def reset_index(self, *, seed=None):
-            self._begin_episode(seed)
-            self.pos = self.t = 0
-            return 0
+    def observation(self):
+        return self.pos
 
-        def step_index(self, action):
-            self.pos = max(0, self.pos - 1) if action == 0 else self.pos + 1
-            self.t += 1
-            done = self.pos == self.n - 1
-            return self.pos, (1.0 if done else 0.0), done, (not done and self.t >= self.max_steps)
-
-        def observation(self):
-            return np.array([self.pos], dtype=np.float32)
-
-        def discretize(self, observation):
-            return int(observation[0])
-
-    return ChainTask
+    def discretize(self, observation):
+        return int(observation)
 
 
 def _train(learner, task, episodes: int, seed: int, epsilon: float = 1.0) -> None:
@@ -153,7 +150,7 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
     from pathlib import Path
 
     done = []
-    chain = _chain_task_class()(capabilities=0)
+    chain = ChainTask(capabilities=0)
     states = range(chain.n - 1)
 
     def make():
@@ -166,7 +163,7 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
     done.append("solves a trivial chain task")
 
     b = make()
-    _train(b, _chain_task_class()(capabilities=0), episodes, seed)
+    _train(b, ChainTask(capabilities=0), episodes, seed)
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa), \
         "two runs with one seed gave different parameters"

@@ -36,27 +36,17 @@ import capframe
 from capframe.errors import ConfigError
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
-from capframe.validators import non_negative, open_unit_interval, positive
+from capframe.validators import non_negative, one_of, open_unit_interval, positive
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
 VARIANTS = ("paper", "renormalised", "masked-combination")
-
-
-def _variant(instance, attribute, value):
-    if value not in VARIANTS:
-        raise ValueError(f"variant must be one of {list(VARIANTS)}, got {value!r}")
-
-
-def _likelihood(instance, attribute, value):
-    if value not in LIKELIHOODS:
-        raise ValueError(f"likelihood must be one of {list(LIKELIHOODS)}, got {value!r}")
 
 
 @attrs.frozen
 class PolicyEvidenceParams:
     """Likelihood model of the pre-trained policies."""
 
-    likelihood: str = attrs.field(default="boltzmann", validator=_likelihood)
+    likelihood: str = attrs.field(default="boltzmann", validator=one_of(LIKELIHOODS))
     """``boltzmann`` or ``epsilon-greedy``."""
     temperature: float = attrs.field(default=1.0, validator=positive)
     """Boltzmann temperature, in reward units."""
@@ -65,7 +55,7 @@ class PolicyEvidenceParams:
     tolerance: float = attrs.field(default=0.0, validator=non_negative)
     """``epsilon-greedy`` only: actions within this many reward units of the best are all
     greedy."""
-    variant: str = attrs.field(default="paper", validator=_variant)
+    variant: str = attrs.field(default="paper", validator=one_of(VARIANTS))
     """``paper``, ``renormalised`` or ``masked-combination`` (see the module docstring)."""
     weight: float = attrs.field(default=1.0, validator=positive)
     """Tempering: the log-likelihood is multiplied by this."""

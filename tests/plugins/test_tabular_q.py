@@ -4,53 +4,25 @@ from __future__ import annotations
 
 import random
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
 import capframe
 from capframe.agent import PretrainParams, greedy_return, pretrain_policy
 from capframe.errors import CheckpointError
-from capframe.interfaces import Task
+from capframe.testing import ChainTask
 from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
 
 LEFT, RIGHT = 0, 1
 
 
-class Chain(Task):
+class Chain(ChainTask):
     """States 0..4 in a row; start at 0; reward 1 on reaching 4 (terminal), 0 otherwise.
 
     ``left`` at 0 stays at 0. Time limit ``max_steps`` (truncated)."""
 
-    capability_names = ("strong",)
-    action_names = ("left", "right")
-    action_requirements = ((), ())
-    n_discrete_states = 5
-
     def __init__(self, capabilities=None, max_steps=20):
-        super().__init__(capabilities)
-        self.observation_space = gym.spaces.Discrete(5)
-        self.max_steps = max_steps
-        self.s = 0
-        self.t = 0
-
-    def reset_index(self, *, seed=None):
-        self._begin_episode(seed)
-        self.s, self.t = 0, 0
-        return self.s
-
-    def step_index(self, action):
-        self.s = min(4, self.s + 1) if action == RIGHT else max(0, self.s - 1)
-        self.t += 1
-        terminated = self.s == 4
-        return self.s, 1.0 if terminated else 0.0, terminated, (not terminated
-                                                                 and self.t >= self.max_steps)
-
-    def observation(self):
-        return self.s
-
-    def discretize(self, observation):
-        return int(observation)
+        super().__init__(capabilities, n=5, max_steps=max_steps)
 
 
 def analytic_q(gamma):
