@@ -96,9 +96,30 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
         return lr
 
     policies = [learner_from(results[c]) for c in range(n)]
+    random_policy = learner_from(results[None])
     meta = bank_meta(cfg)
-    meta.update(pretrain=attrs.asdict(p), seed=cfg.seed)
-    return PolicyBank(space, probe.action_names, policies, learner_from(results[None]), meta)
+    meta.update(pretrain=attrs.asdict(p), seed=cfg.seed,
+                greedy_returns=bank_quality(cfg, space, policies, random_policy))
+    return PolicyBank(space, probe.action_names, policies, random_policy, meta)
+
+
+def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes: int = 100
+                 ) -> dict[str, dict[str, float]]:
+    """Mean greedy return of every pre-trained policy with every person (rows: the policy,
+    columns: the person), on seeded evaluation episodes. Policy ``c`` should do best with
+    person ``c``: Eq. 4 assumes ``pi*(. | s, c)`` is optimal for ``c``."""
+    from capframe.agent import greedy_return
+
+    table = {}
+    named = [(space.combination_name(c), pol) for c, pol in enumerate(policies)]
+    named.append(("random", random_policy))
+    for name, pol in named:
+        table[name] = {
+            space.combination_name(c): round(greedy_return(
+                make_task(cfg, capabilities=c), pol, episodes,
+                seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, space.n_combinations + 1, c)), 2)
+            for c in range(space.n_combinations)}
+    return table
 
 
 def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
@@ -239,6 +260,13 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         bank.save(bank_file)
         log(f"pre-trained {bank.space.n_combinations + 1} policies in "
             f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
+        for person in bank.space.combination_names:
+            scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()}
+            best = max(scores, key=scores.get)
+            if best not in (person, "random") and scores[best] > scores[person] + 1.0:
+                log(f"warning: with person {person!r} the policy pre-trained for {best!r} "
+                    f"returns {scores[best]} against {scores[person]} for its own; Eq. 4 "
+                    "assumes each policy is best for its combination (pre-train longer?)")
     bank_digest = sha256_file(bank_file)
     if resume and bank_state.is_file() and bank_state.read_text().strip() != bank_digest:
         raise ConfigError(f"--resume: {out} was started with another policy bank than "
@@ -302,6 +330,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     from capframe.results import summarise
 
     summary = summarise(out, cfg, bank.space, returns, estimates)
+    if "greedy_returns" in bank.meta:
+        summary["bank_greedy_returns"] = bank.meta["greedy_returns"]
     t_plots = 0.0
     if plots:
         from capframe.plotting import plot_all
