@@ -156,6 +156,10 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
         c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
         if c is not None:
             evidence.append(c)
+    if experiment is not None and not evidence and not ev_tables and \
+            any(a != "rl" for a in experiment.agents):
+        problems.append("evidence: empty, so the rlc agents would never update their estimate; "
+                        "add [[evidence]] name = \"policy\" or run only agent \"rl\"")
     if task is not None and experiment is not None:
         space_names = task.spec.factory(task.params).capability_space
         for field in ("combinations", "plot_combinations"):

@@ -124,7 +124,13 @@ class NavigationTask(Task):
     def __init__(self, capabilities=None, params: NavigationParams | None = None,
                  render_mode: str | None = None, **kwargs):
         if kwargs:
-            params = attrs.evolve(params or NavigationParams(), **kwargs)
+            from capframe.registry import attrs_problems, parse_attrs
+
+            base = attrs.asdict(params or NavigationParams())
+            problems = attrs_problems(NavigationParams, kwargs, "NavigationTask")
+            if problems:
+                raise capframe.ConfigError(problems)
+            params = parse_attrs(NavigationParams, {**base, **kwargs}, "NavigationTask")
         self.params = params or NavigationParams()
         super().__init__(capabilities)
         self.render_mode = render_mode
