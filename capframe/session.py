@@ -40,15 +40,16 @@ class Session:
             raise ConfigError(f"requirements must be (n_actions, {space.k}), "
                               f"got {self.requirements.shape}")
         self.n_actions = self.requirements.shape[0]
-
         self.model = model
         self.sources = list(sources)
         self.threshold = float(threshold)
         self.batch_length = batch_length
         self.record_contributions = record_contributions
-        if context is not None:
-            for s in self.sources:
-                s.bind(context)
+        if context is None:  # sources still learn the spaces (and fail early if they need more)
+            context = EvidenceContext(capability_space=space, n_actions=self.n_actions,
+                                      requirements=self.requirements)
+        for src in self.sources:
+            src.bind(context)
         self._obs: list = []
         self._actions: list[int] = []
         self._enabled: list = []
