@@ -261,9 +261,10 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         log(f"pre-trained {bank.space.n_combinations + 1} policies in "
             f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
         for person in bank.space.combination_names:
-            scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()}
+            scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()
+                      if pol != "random"}
             best = max(scores, key=scores.get)
-            if best not in (person, "random") and scores[best] > scores[person] + 1.0:
+            if best != person and scores[best] > scores[person] + 1.0:
                 log(f"warning: with person {person!r} the policy pre-trained for {best!r} "
                     f"returns {scores[best]} against {scores[person]} for its own; Eq. 4 "
                     "assumes each policy is best for its combination (pre-train longer?)")
