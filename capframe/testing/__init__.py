@@ -73,6 +73,31 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
             assert env.discretize(obs) == info["state_index"], "discretize(reset obs) differs"
     done.append("discretize(observation) agrees with the fast path")
 
+    # each declared capability must change the dynamics or the rewards (else it cannot be
+    # estimated): flip one capability, replay the same actions on the same seeds
+    full = space.n_combinations - 1
+    for j, cap in enumerate(space.names):
+        with_cap = spec.factory(spec.params(), capabilities=full)
+        without = spec.factory(spec.params(), capabilities=full & ~(1 << j))
+        differs = False
+        for trial in range(20):
+            act_rng = np.random.default_rng(seed + trial)
+            a_with = with_cap.reset_index(seed=seed + trial)
+            a_without = without.reset_index(seed=seed + trial)
+            for _ in range(100):
+                act = int(act_rng.integers(with_cap.action_space.n))
+                x, y = with_cap.step_index(act), without.step_index(act)
+                if x != y:
+                    differs = True
+                    break
+                if x[2] or x[3]:
+                    break
+            if differs:
+                break
+        assert differs, (f"capability {cap!r} changes neither the dynamics nor the rewards in "
+                         "20 seeded random rollouts: it cannot be estimated")
+    done.append("each declared capability changes the dynamics or the rewards")
+
     total = 0.0
     env.reset_index(seed=seed)
     for _ in range(n_steps):

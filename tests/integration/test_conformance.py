@@ -77,3 +77,27 @@ def test_the_model_kit_catches_a_model_that_is_not_bayes():
                         factory=lambda params, space, log_prior=None: Halved(space, log_prior))
     with pytest.raises(AssertionError, match="Bayes"):
         check_capability_model(spec)
+
+
+from capframe_plugins.tasks.navigation import NavigationTask  # noqa: E402
+
+
+class Oblivious(NavigationTask):
+    """Every person walks fast and opens doors, whatever the combination."""
+
+    def reset_index(self, *, seed=None):
+        s = super().reset_index(seed=seed)
+        self._fast = self._open = True
+        return s
+
+
+def _make_oblivious(params, capabilities=None):
+    return Oblivious(capabilities, params)
+
+
+def test_the_task_kit_catches_a_capability_that_changes_nothing():
+    import attrs
+
+    spec = attrs.evolve(REG.get("task", "navigation"), factory=_make_oblivious)
+    with pytest.raises(AssertionError, match="'fast' changes neither"):
+        check_task(spec)

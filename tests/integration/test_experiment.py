@@ -277,7 +277,7 @@ def test_cli_check_task_navigation():
     result = CliRunner().invoke(main, ["check", "task", "navigation"])
     assert result.exit_code == 0, result.output
     ok = [line for line in result.stdout.splitlines() if line.startswith("ok  ")]
-    assert len(ok) == 7
+    assert len(ok) == 8
 
 
 def test_cli_check_unknown_task_exits_2():
