@@ -82,8 +82,9 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
         differs = False
         for trial in range(20):
             act_rng = np.random.default_rng(seed + trial)
-            a_with = with_cap.reset_index(seed=seed + trial)
-            a_without = without.reset_index(seed=seed + trial)
+            if with_cap.reset_index(seed=seed + trial) != without.reset_index(seed=seed + trial):
+                differs = True
+                break
             for _ in range(100):
                 act = int(act_rng.integers(with_cap.action_space.n))
                 x, y = with_cap.step_index(act), without.step_index(act)
