@@ -13,8 +13,9 @@ from capframe.interfaces import Task
 
 def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     """Check a registered task: gymnasium's env checker, equal spaces for every combination,
-    seeded determinism, the fast path agreeing with ``step``, a pickle round trip, and a long
-    random run that stays finite. Returns the names of the checks that passed."""
+    seeded determinism, the fast path agreeing with ``step``, a pickle round trip, that each
+    declared capability changes the dynamics or the rewards, and a long random run that stays
+    finite. Returns the names of the checks that passed."""
     from gymnasium.utils.env_checker import check_env
 
     done = []
@@ -34,13 +35,13 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     def rollout(env, seed):
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(seed=seed)
-        out = [obs.tolist()]
+        out = [np.asarray(obs).tolist()]
         for _ in range(200):
             obs, r, te, tr, _ = env.step(int(rng.integers(env.action_space.n)))
-            out.append((obs.tolist(), r, te, tr))
+            out.append((np.asarray(obs).tolist(), r, te, tr))
             if te or tr:
                 obs, _ = env.reset()
-                out.append(obs.tolist())
+                out.append(np.asarray(obs).tolist())
         return out
 
     for c, e in enumerate(envs):
