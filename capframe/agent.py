@@ -86,10 +86,13 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                params: AgentParams, episodes: int, rng: random.Random, *, guided: bool = False,
                record_every: int = 1, on_episode: Callable[[int, float], None] | None = None
                ) -> OnlineResult:
-    """Run ``episodes`` episodes of online learning. ``session=None`` is the ``rl`` agent."""
+    """Run ``episodes`` episodes of online learning. ``session=None`` is the ``rl`` agent.
+    With a task that declares action validity, every choice (greedy, random, advice) and
+    every bootstrap is among the actions both valid and enabled."""
     n_actions = task.action_space.n
     all_actions = list(range(n_actions))
     enabled = session.enabled_actions if session is not None else all_actions
+    available = _available_actions(task)
     estimates = []
     if session is not None:
         estimates.append((0, tuple(float(m) for m in session.marginals)))
@@ -109,17 +112,18 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
         s = task.reset_index()
         g = 0.0
         while True:
+            choices = enabled if available is None else available(enabled, s)
             if rand() < eps:
                 explore = True
                 kk = k0 * (1.0 - advice / k_decay) if advice < k_decay else 0.0
                 if guided and kk > 0.0 and rand() < kk:
-                    a = bank.greedy_action(session.estimate, s, enabled)
+                    a = bank.greedy_action(session.estimate, s, choices)
                     advice += 1
                 else:
-                    a = enabled[int(rand() * len(enabled))]
+                    a = choices[int(rand() * len(choices))]
             else:
                 explore = False
-                a = greedy(s, enabled)
+                a = greedy(s, choices)
             s2, r, terminated, truncated = step(a)
             g += r
             total_steps += 1
@@ -130,14 +134,17 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
             else:
                 informative = True
             if session is not None and not explore and informative:
-                if session.observe(s, a, False, enabled):
+                if session.observe(s, a, False, choices):
                     enabled = session.enabled_actions
                     updates += 1
                     if updates % record_every == 0:
                         estimates.append((session.n_evidence,
                                           tuple(float(m) for m in session.marginals)))
-            update(s, a, r, s2, terminated, truncated,
-                   None if session is None else enabled)
+            if available is not None:
+                nxt = available(enabled, s2)
+            else:
+                nxt = None if session is None else enabled
+            update(s, a, r, s2, terminated, truncated, nxt)
             if terminated or truncated:
                 break
             s = s2
@@ -149,6 +156,30 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
         # with record_every > 1 the last update may be unrecorded: keep the final estimate
         estimates.append((session.n_evidence, tuple(float(m) for m in session.marginals)))
     return OnlineResult(returns, estimates, total_steps)
+
+
+def _available_actions(task: Task):
+    """For a task with action validity: ``f(enabled, state) -> list`` of the actions both
+    enabled and valid, cached per (enabled list, valid tuple); None for other tasks. If the
+    mask leaves no valid action, the valid actions are used (the robot must act)."""
+    if not getattr(task, "has_action_validity", False):
+        return None
+    valid_of = task.valid_actions
+    cache: dict = {}
+
+    def available(enabled, state):
+        valid = valid_of(state)
+        if valid is None:
+            return enabled
+        key = (id(enabled), valid)
+        out = cache.get(key)
+        if out is None:
+            vs = set(valid)
+            out = [a for a in enabled if a in vs] or sorted(vs)
+            cache[key] = out
+        return out
+
+    return available
 
 
 @attrs.frozen
@@ -171,6 +202,8 @@ def pretrain_policy(task: Task, learner: Learner, params: PretrainParams, episod
                     rng: random.Random) -> Learner:
     """Epsilon-greedy Q-learning with linearly decaying epsilon; returns the learner."""
     n = task.action_space.n
+    everything = list(range(n))
+    available = _available_actions(task)
     e0, e1 = params.epsilon_start, params.epsilon_end
     rand = rng.random
     greedy, update, step = learner.greedy_action, learner.update, task.step_index
@@ -178,9 +211,15 @@ def pretrain_policy(task: Task, learner: Learner, params: PretrainParams, episod
         eps = e0 + (e1 - e0) * (ep / max(1, episodes - 1))
         s = task.reset_index()
         while True:
-            a = int(rand() * n) if rand() < eps else greedy(s)
-            s2, r, terminated, truncated = step(a)
-            update(s, a, r, s2, terminated, truncated)
+            if available is None:
+                a = int(rand() * n) if rand() < eps else greedy(s)
+                s2, r, terminated, truncated = step(a)
+                update(s, a, r, s2, terminated, truncated)
+            else:
+                choices = available(everything, s)
+                a = choices[int(rand() * len(choices))] if rand() < eps else greedy(s, choices)
+                s2, r, terminated, truncated = step(a)
+                update(s, a, r, s2, terminated, truncated, available(everything, s2))
             if terminated or truncated:
                 break
             s = s2
@@ -191,11 +230,14 @@ def greedy_return(task: Task, learner: Learner, episodes: int, seed: int,
                   enabled=None) -> float:
     """Mean undiscounted return of the greedy policy (evaluation, no learning)."""
     total = 0.0
+    available = _available_actions(task)
+    base = enabled if enabled is not None else list(range(task.action_space.n))
     task.reset_index(seed=seed)
     for ep in range(episodes):
         s = task.reset_index() if ep else task.reset_index(seed=seed)
         while True:
-            s, r, terminated, truncated = task.step_index(learner.greedy_action(s, enabled))
+            choices = enabled if available is None else available(base, s)
+            s, r, terminated, truncated = task.step_index(learner.greedy_action(s, choices))
             total += r
             if terminated or truncated:
                 break

@@ -33,12 +33,18 @@ class Task(gym.Env, abc.ABC):
       ``discretize(step(a)[0]) == step_index(a)[0]`` for the same random stream.
     * Randomness comes only from the generator seeded by ``reset(seed=...)`` (a
       ``random.Random`` seeded from gymnasium's ``np_random`` for per-step speed).
+    * Optional action validity: a task whose actions are not all meaningful everywhere sets
+      ``has_action_validity = True`` and returns the valid actions of a state index from
+      :meth:`valid_actions` (a tuple, the same object for the same set). Learners and
+      exploration then choose among actions that are both valid and enabled by the
+      capability mask; ``info["action_mask"]`` carries them for gymnasium users.
     """
 
     capability_names: ClassVar[tuple[str, ...]] = ()
     action_names: ClassVar[tuple[str, ...]] = ()
     action_requirements: ClassVar[tuple[tuple[str, ...], ...]] = ()
     n_discrete_states: int = 0
+    has_action_validity: ClassVar[bool] = False
 
     def __init__(self, capabilities: Any = None):
         self.capability_space = CapabilitySpace(self.capability_names)
@@ -108,7 +114,17 @@ class Task(gym.Env, abc.ABC):
         return self.observation(), reward, terminated, truncated, self.info(state)
 
     def info(self, state_index: int) -> dict:
-        return {"state_index": state_index, "combination": self.combination}
+        info = {"state_index": state_index, "combination": self.combination}
+        if self.has_action_validity:
+            mask = np.zeros(self.action_space.n, dtype=np.int8)
+            mask[list(self.valid_actions(state_index))] = 1
+            info["action_mask"] = mask
+        return info
+
+    def valid_actions(self, state_index: int) -> tuple[int, ...] | None:
+        """The actions valid in a state (only called when ``has_action_validity``); None
+        means all of them."""
+        return None
 
     # -- to implement -----------------------------------------------------------------------
     @abc.abstractmethod
