@@ -105,6 +105,9 @@ class NavigationParams:
     """Added on reaching the goal."""
     distance_penalty: float = -50.0
     """Added when the distance to the person exceeds 1 unit."""
+    door_action_only_at_doors: bool = False
+    """Declare ``open_door`` valid only next to a closed door (action validity). Off by
+    default: the paper's robot may ask anywhere (away from a door it is a one-step wait)."""
 
 
 class NavigationTask(Task):
@@ -173,6 +176,13 @@ class NavigationTask(Task):
             for c in range(WIDTH * HEIGHT)
         ]
         self._door_at = door_at
+        # action validity (optional): open_door only where a closed door is adjacent
+        self.has_action_validity = self.params.door_action_only_at_doors
+        walk, walk_or_open = tuple(range(8)), tuple(range(9))
+        self._valid = [
+            walk_or_open if self._adjacent[si // (N_DIST * 4)] & ~(si % 4) else walk
+            for si in range(self.n_discrete_states)
+        ]
         self._goal = GOAL[1] * WIDTH + GOAL[0]
         self.cell = START[1] * WIDTH + START[0]
         self.door_bits = 0
@@ -273,6 +283,9 @@ class NavigationTask(Task):
         if d > 2 or (shift and (u >= shift[0][0] or u < 1.0 - shift[0][0])):
             d = self._bucket()  # |noise| >= 0.5 moves the rounding (never at sigma = 0.05)
         return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
+
+    def valid_actions(self, state_index: int):
+        return self._valid[state_index] if self.has_action_validity else None
 
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:
