@@ -300,8 +300,11 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     else:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_init_worker,
                                  initargs=(cfg, bank_file)) as ex:
-            for trial, combo, results in ex.map(_trial_job, jobs, chunksize=1):
+            step = max(1, len(jobs) // 10)
+            for i, (trial, combo, results) in enumerate(ex.map(_trial_job, jobs, chunksize=1)):
                 done[(trial, combo)] = results
+                if (i + 1) % step == 0 and i + 1 < len(jobs):
+                    log(f"  {i + 1}/{len(jobs)} jobs done ({time.perf_counter() - t1:.0f} s)")
     t_online = time.perf_counter() - t1
 
     # -- merge, in a fixed order: agent, trial, combination, episode -----------------------
