@@ -1,5 +1,6 @@
 """Conformance checks that plugin authors run on their components (like gymnasium's
-``check_env``). Each check raises ``AssertionError`` with a message saying what is wrong."""
+``check_env``). Each check raises :class:`ConformanceError` (an ``AssertionError``) with a
+message saying what is wrong."""
 
 from __future__ import annotations
 
@@ -9,6 +10,16 @@ import gymnasium as gym
 import numpy as np
 
 from capframe.interfaces import Task
+
+
+class ConformanceError(AssertionError):
+    """A component failed a conformance check (an AssertionError, so test runners show it as
+    a failure; raised explicitly, so it survives ``python -O``)."""
+
+
+def _require(condition, message: str) -> None:
+    if not condition:
+        raise ConformanceError(message)
 
 
 def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
@@ -26,10 +37,10 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
         check_env(e, skip_render_check=True)
     done.append("gymnasium check_env for every combination")
     for e in envs[1:]:
-        assert e.observation_space == envs[0].observation_space, "observation spaces differ"
-        assert e.action_space == envs[0].action_space, "action spaces differ"
+        _require(e.observation_space == envs[0].observation_space, "observation spaces differ")
+        _require(e.action_space == envs[0].action_space, "action spaces differ")
     done.append("the same spaces for every combination")
-    assert len(probe.action_names) == probe.action_space.n, "one name per action"
+    _require(len(probe.action_names) == probe.action_space.n, "one name per action")
     done.append("one name and one requirement set per action")
 
     def rollout(env, seed):
@@ -46,32 +57,34 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
 
     for c, e in enumerate(envs):
         f = spec.factory(spec.params(), capabilities=c)
-        assert rollout(e, seed) == rollout(f, seed), f"combination {c}: same seed, other rollout"
+        _require(rollout(e, seed) == rollout(f, seed),
+                 f"combination {c}: same seed, other rollout")
     done.append("the same seed gives the same rollout")
 
     env = envs[-1]
     env.reset(seed=seed)
-    clone = pickle.loads(pickle.dumps(env))
+    clone = pickle.loads(pickle.dumps(env))  # our own bytes, just made: no foreign file
     rng = np.random.default_rng(seed)
     for _ in range(100):
         a = int(rng.integers(env.action_space.n))
         x, y = env.step(a), clone.step(a)
-        assert np.array_equal(x[0], y[0]) and x[1:4] == y[1:4], "pickled copy diverges"
+        _require(np.array_equal(x[0], y[0]) and x[1:4] == y[1:4], "pickled copy diverges")
         if x[2] or x[3]:
             env.reset(), clone.reset()
     done.append("a pickle round trip keeps behaviour")
 
     obs, info = env.reset(seed=seed)
-    assert env.discretize(obs) == info["state_index"], "discretize(reset obs) != state index"
+    _require(env.discretize(obs) == info["state_index"], "discretize(reset obs) != state index")
     a_rng = np.random.default_rng(seed)
     for _ in range(200):
         a = int(a_rng.integers(env.action_space.n))
         obs, r, te, tr, info = env.step(a)
-        assert env.discretize(obs) == info["state_index"], "discretize(obs) != state index"
-        assert 0 <= info["state_index"] < env.n_discrete_states, "state index out of range"
+        _require(env.discretize(obs) == info["state_index"], "discretize(obs) != state index")
+        _require(0 <= info["state_index"] < env.n_discrete_states, "state index out of range")
         if te or tr:
             obs, info = env.reset()
-            assert env.discretize(obs) == info["state_index"], "discretize(reset obs) differs"
+            _require(env.discretize(obs) == info["state_index"],
+                     "discretize(reset obs) differs")
     done.append("discretize(observation) agrees with the fast path")
 
     # each declared capability must change the dynamics or the rewards (else it cannot be
@@ -96,19 +109,20 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
                     break
             if differs:
                 break
-        assert differs, (f"capability {cap!r} changes neither the dynamics nor the rewards in "
-                         "20 seeded random rollouts: it cannot be estimated")
+        _require(differs,
+                 f"capability {cap!r} changes neither the dynamics nor the rewards in "
+                 "20 seeded random rollouts: it cannot be estimated")
     done.append("each declared capability changes the dynamics or the rewards")
 
     total = 0.0
     env.reset_index(seed=seed)
     for _ in range(n_steps):
         s, r, te, tr = env.step_index(int(a_rng.integers(env.action_space.n)))
-        assert np.isfinite(r), "non-finite reward"
+        _require(np.isfinite(r), "non-finite reward")
         total += r
         if te or tr:
             env.reset_index()
-    assert np.isfinite(total)
+    _require(np.isfinite(total), "the total reward of the random run is not finite")
     done.append(f"{n_steps} random steps stay finite")
     return done
 
@@ -186,14 +200,15 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
     a = make()
     _train(a, chain, episodes, seed)
     greedy = [a.greedy_action(s) for s in states]
-    assert greedy == [1] * len(greedy), f"greedy actions on the chain {greedy}, expected all 1"
+    _require(greedy == [1] * len(greedy),
+             f"greedy actions on the chain {greedy}, expected all 1")
     done.append("solves a trivial chain task")
 
     b = make()
     _train(b, ChainTask(capabilities=0), episodes, seed)
     sa, sb = a.state_dict(), b.state_dict()
-    assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa), \
-        "two runs with one seed gave different parameters"
+    _require(sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa),
+             "two runs with one seed gave different parameters")
     done.append("deterministic under a seed")
 
     rng = np.random.default_rng(seed)
@@ -206,17 +221,17 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
         c = make()
         c.load(path)
     sc = c.state_dict()
-    assert all(np.array_equal(sc[k], perturbed[k]) for k in perturbed), \
-        "save/load changed the parameters"
-    assert [c.greedy_action(s) for s in states] == [a.greedy_action(s) for s in states], \
-        "save/load changed the actions"
+    _require(all(np.array_equal(sc[k], perturbed[k]) for k in perturbed),
+             "save/load changed the parameters")
+    _require([c.greedy_action(s) for s in states] == [a.greedy_action(s) for s in states],
+             "save/load changed the actions")
     done.append("save/load round trip keeps parameters and actions")
 
     for s in states:
         v = np.asarray(a.action_values(s), dtype=float)
-        assert v.shape == (chain.action_space.n,) and np.all(np.isfinite(v)), \
-            f"action values at {s}: {v}"
-        assert a.greedy_action(s, [0]) == 0, "greedy_action ignored the enabled set"
+        _require(v.shape == (chain.action_space.n,) and np.all(np.isfinite(v)),
+                 f"action values at {s}: {v}")
+        _require(a.greedy_action(s, [0]) == 0, "greedy_action ignored the enabled set")
     done.append("finite action values; greedy choice only among enabled actions")
     return done
 
@@ -239,7 +254,8 @@ def check_capability_model(spec, seed: int = 0) -> list[str]:
         for ll in lls:
             model.update(ll)
         p = model.probabilities
-        assert math.isclose(p.sum(), 1.0, abs_tol=1e-9), f"k={k}: probabilities sum to {p.sum()}"
+        _require(math.isclose(p.sum(), 1.0, abs_tol=1e-9),
+                 f"k={k}: probabilities sum to {p.sum()}")
         brute = []
         for i, bits in enumerate(itertools.product((0, 1), repeat=k)):
             idx = sum(b << j for j, b in enumerate(reversed(bits)))
@@ -251,14 +267,15 @@ def check_capability_model(spec, seed: int = 0) -> list[str]:
             want[idx] = w / z
         params = getattr(spec.params(), "forgetting", 0.0)
         if not params:
-            assert np.allclose(p, want, atol=1e-9), f"k={k}: {p} differs from Bayes {want}"
+            _require(np.allclose(p, want, atol=1e-9), f"k={k}: {p} differs from Bayes {want}")
         marg = model.marginals
-        assert np.allclose(marg, p @ space.bits, atol=1e-9), "marginals != probabilities @ bits"
+        _require(np.allclose(marg, p @ space.bits, atol=1e-9),
+                 "marginals != probabilities @ bits")
         other = spec.factory(spec.params(), space=space, log_prior=prior)
         for ll in reversed(lls):
             other.update(ll)
         if not params:
-            assert np.allclose(other.probabilities, p, atol=1e-9), "evidence order mattered"
+            _require(np.allclose(other.probabilities, p, atol=1e-9), "evidence order mattered")
     done.append("sums to one; equals brute-force Bayes for k = 1..3; order-independent")
     return done
 
@@ -282,17 +299,18 @@ def check_evidence_source(spec, task_spec, bank, seed: int = 0) -> list[str]:
     batch = EvidenceBatch.of(states, actions, np.ones((10, task.action_space.n), bool))
     ll = np.asarray(src.log_likelihood(batch), dtype=float)
     n = task.capability_space.n_combinations
-    assert ll.shape == (n,), f"log-likelihood shape {ll.shape}, expected ({n},)"
-    assert not np.isnan(ll).any() and not (ll == np.inf).any(), f"NaN or +inf in {ll}"
+    _require(ll.shape == (n,), f"log-likelihood shape {ll.shape}, expected ({n},)")
+    _require(not np.isnan(ll).any() and not (ll == np.inf).any(), f"NaN or +inf in {ll}")
     done.append("one finite value (or -inf) per combination")
     again = np.asarray(src.log_likelihood(batch), dtype=float)
-    assert np.array_equal(ll, again), "the same batch scored twice gave different values"
+    _require(np.array_equal(ll, again), "the same batch scored twice gave different values")
     done.append("deterministic")
     space = task.capability_space
     a = JointCapabilityModel(space, space.independent_log_prior(0.8))
     b = JointCapabilityModel(space, space.independent_log_prior(0.8))
     a.update(ll)
     b.update(ll + 123.0)
-    assert np.allclose(a.probabilities, b.probabilities, atol=1e-12), "a constant shift mattered"
+    _require(np.allclose(a.probabilities, b.probabilities, atol=1e-12),
+             "a constant shift mattered")
     done.append("unchanged in effect by a constant shift")
     return done
