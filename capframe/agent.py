@@ -15,7 +15,6 @@ All three start from the same value function, taken from the policy bank (``init
 from __future__ import annotations
 
 import random
-from collections.abc import Callable
 
 import attrs
 
@@ -84,8 +83,7 @@ class OnlineResult:
 
 def run_online(task: Task, learner: Learner, session: Session | None, bank: PolicyBank | None,
                params: AgentParams, episodes: int, rng: random.Random, *, guided: bool = False,
-               record_every: int = 1, on_episode: Callable[[int, float], None] | None = None
-               ) -> OnlineResult:
+               record_every: int = 1) -> OnlineResult:
     """Run ``episodes`` episodes of online learning. ``session=None`` is the ``rl`` agent.
     With a task that declares action validity, every choice (greedy, random, advice) and
     every bootstrap is among the actions both valid and enabled."""
@@ -149,8 +147,6 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                 break
             s = s2
         returns.append(g)
-        if on_episode is not None:
-            on_episode(ep, g)
     if session is not None and estimates[-1][0] != session.n_evidence and \
             session.n_updates and updates % record_every:
         # with record_every > 1 the last update may be unrecorded: keep the final estimate
