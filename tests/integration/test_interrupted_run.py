@@ -1,0 +1,62 @@
+"""A run killed in the middle keeps its finished trials, and --resume finishes it with the
+same result as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = """
+seed = 11
+[experiment]
+trials = 6
+episodes = 150
+workers = 1
+[task]
+name = "navigation"
+[pretrain]
+episodes = 300
+"""
+
+
+def _run(args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "capframe.cli", "run", *args],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, **kw)
+
+
+def test_kill_then_resume_equals_an_uninterrupted_run(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(CONFIG)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert _run([str(cfg), "--out", str(whole), "--no-plots"]).wait(timeout=300) == 0
+
+    proc = _run([str(cfg), "--out", str(cut), "--no-plots"])
+    parts = cut / "parts"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        done = list(parts.glob("*.returns.csv")) if parts.exists() else []
+        if len(done) >= 3:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    finished = sorted(p.name for p in parts.glob("*.returns.csv"))
+    assert 3 <= len(finished) < 24, finished  # killed in the middle
+    # every finished part is whole: its estimates file exists and both parse to the end
+    for ret in parts.glob("*.returns.csv"):
+        est = ret.with_name(ret.name.replace(".returns.csv", ".estimates.csv"))
+        assert est.is_file()
+        assert ret.read_text().endswith("\n") and est.read_text().endswith("\n")
+    assert not (cut / "returns.csv").exists()  # no merged output from a half run
+
+    resumed = _run([str(cfg), "--out", str(cut), "--no-plots", "--resume"])
+    _, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err.decode()
+    assert f"running {24 - len(finished)} of 24 jobs" in err.decode()  # finished ones kept
+    for name in ("returns.csv", "estimates.csv"):
+        assert (cut / name).read_bytes() == (whole / name).read_bytes(), name
