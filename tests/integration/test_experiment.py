@@ -321,3 +321,21 @@ def test_full_scale_navigation_reproduces_the_papers_ordering(tmp_path):
     assert early["rlc-kexp"] > early["rlc"] > early["rl"], early
     on_disk = json.loads((tmp_path / "full" / "summary.json").read_text())
     assert on_disk["agents"]["rlc"]["early_mean"][0] == early["rlc"]
+
+
+def test_a_bank_for_other_learner_parameters_is_refused(tmp_path):
+    from capframe.config import load_config
+    from capframe.errors import CheckpointError
+    from capframe.experiment import load_bank, pretrain
+
+    root = Path(__file__).resolve().parents[2]
+    cfg = load_config(root / "configs" / "navigation-quick.toml",
+                      overrides={"pretrain.episodes": 50})
+    bank = tmp_path / "bank.npz"
+    pretrain(cfg, workers=1).save(bank)
+    other = load_config(root / "configs" / "navigation-quick.toml",
+                        overrides={"learner.gamma": 0.99})
+    with pytest.raises(CheckpointError) as exc:
+        load_bank(other, bank)
+    assert "learner_params: saved {'alpha': 0.1, 'gamma': 0.95" in str(exc.value)
+    assert "expected {'alpha': 0.1, 'gamma': 0.99" in str(exc.value)
