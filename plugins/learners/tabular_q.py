@@ -65,15 +65,8 @@ class TabularQ(Learner):
 
     def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
         row = self.q[observation]
-        if enabled is None:
-            enabled = self._all
-        best = enabled[0]
-        bv = row[best]
-        for a in enabled:
-            v = row[a]
-            if v > bv:
-                best, bv = a, v
-        return best
+        # max() returns the first maximal element: ties go to the earliest enabled action
+        return max(self._all if enabled is None else enabled, key=row.__getitem__)
 
     def update(self, observation, action, reward, next_observation, terminated, truncated,
                next_enabled=None) -> None:
@@ -85,7 +78,7 @@ class TabularQ(Learner):
             if next_enabled is None:
                 m = max(nrow)
             else:
-                m = max([nrow[a] for a in next_enabled])
+                m = max(map(nrow.__getitem__, next_enabled))
             target = reward + self.gamma * m
         row[action] += self.alpha * (target - row[action])
         self.visits[observation] += 1
