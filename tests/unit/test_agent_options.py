@@ -7,6 +7,8 @@ is known in advance) and an evidence source that records every batch it is given
 
 from __future__ import annotations
 
+import functools
+
 import random
 from collections import Counter
 
@@ -25,13 +27,9 @@ from capframe_plugins.models.joint import JointCapabilityModel
 LEFT, RIGHT = 0, 1
 
 
-class Chain(ChainTask):
-    """States 0..4 in a row; start at 0; reward 1 on reaching 4 (terminal), 0 otherwise.
-
-    ``left`` at 0 stays at 0. Time limit ``max_steps`` (truncated)."""
-
-    def __init__(self, capabilities=None, max_steps=20):
-        super().__init__(capabilities, n=5, max_steps=max_steps)
+# states 0..4 in a row; start at 0; reward 1 on reaching 4 (terminal), 0 otherwise;
+# `left` at 0 stays at 0; time limit `max_steps` (truncated)
+Chain = functools.partial(ChainTask, n=5, max_steps=20)
 
 
 class Recorder(EvidenceSource):
