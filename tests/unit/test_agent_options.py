@@ -8,7 +8,6 @@ is known in advance) and an evidence source that records every batch it is given
 from __future__ import annotations
 
 import functools
-
 import random
 from collections import Counter
 
