@@ -60,7 +60,6 @@ class Session:
         self.contributions: list[dict[str, Any]] = []
         """With ``record_contributions``: per update and source, the step and its L vector."""
         self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
-        self._broadcast: dict[tuple[int, int], np.ndarray] = {}
         self._refresh_mask()
 
     @classmethod
@@ -135,12 +134,7 @@ class Session:
     def _mask_rows(self) -> np.ndarray:
         first = self._enabled[0]
         if isinstance(first, np.ndarray) and all(e is first for e in self._enabled):
-            key = (id(first), len(self._enabled))
-            view = self._broadcast.get(key)
-            if view is None or view.base is None:
-                view = np.broadcast_to(first, (len(self._enabled), self.n_actions))
-                self._broadcast[key] = view
-            return view
+            return np.broadcast_to(first, (len(self._enabled), self.n_actions))
         rows = []
         cache: dict[int, np.ndarray] = {}
         for e in self._enabled:

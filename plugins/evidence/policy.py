@@ -153,16 +153,15 @@ class PolicyEvidence(EvidenceSource):
         observations = batch.observations
         tabular = bank.tabular is not None
         reliable = self._reliable()  # raises if min_state_visits > 0 and no visit counts
-        if reliable is not None:
+        if tabular or reliable is not None:  # discrete state indices
             observations = np.asarray(observations, dtype=np.intp)
+        if reliable is not None:
             keep = reliable[observations]
             if not keep.all():
                 observations, actions, enabled = (observations[keep], actions[keep],
                                                   enabled[keep])
                 if len(actions) == 0:
                     return np.zeros(n_comb)
-        if tabular:
-            observations = np.asarray(observations, dtype=np.intp)
         variant = self.params.variant
         if variant == "paper":
             groups = [(None, np.arange(len(actions)))]

@@ -148,8 +148,7 @@ class JointCapabilityModel(CapabilityModel):
         shifted = new - m  # max first, then the small log-sum (exact even for |m| ~ 1e17)
         self._log = shifted - np.log(np.exp(shifted).sum())
         self._log_list = self._log.tolist()
-        self._any_ruled_out = bool(np.isneginf(self._log).any()) if not finite.all() or \
-            self._any_ruled_out else False
+        self._any_ruled_out = bool(np.isneginf(self._log).any())
         self._marg = None
 
     @property

@@ -37,8 +37,7 @@ def test_kill_then_resume_equals_an_uninterrupted_run(tmp_path):
 
     proc = _run([str(cfg), "--out", str(cut), "--no-plots"])
     parts = cut / "parts"
-    deadline = time.time() + 240
-    while time.time() < deadline:
+    for _ in range(4800):  # poll (at most ~4 minutes) until a few trials are on disk
         done = list(parts.glob("*.returns.csv")) if parts.exists() else []
         if len(done) >= 3:
             break
