@@ -13,7 +13,7 @@ import attrs
 
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
 from capframe.errors import ConfigError, UnknownComponentError
-from capframe.registry import ComponentSpec, Registry, attrs_problems, parse_attrs
+from capframe.registry import ComponentSpec, Registry, parse_attrs
 from capframe.validators import at_least_one, non_negative, one_of
 
 
@@ -95,10 +95,6 @@ def _component(registry: Registry, kind: str, table: Any, path: str, default: st
     except UnknownComponentError as exc:
         problems.append(f"{path}.name: {exc}")
         return None
-    sub = attrs_problems(spec.params, table, path)
-    if sub:
-        problems.extend(sub)
-        return None
     try:
         params = parse_attrs(spec.params, table, path)
     except ConfigError as exc:
@@ -109,10 +105,6 @@ def _component(registry: Registry, kind: str, table: Any, path: str, default: st
 
 def _section(cls, data: Mapping, key: str, problems: list[str]):
     table = data.get(key, {})
-    sub = attrs_problems(cls, table, key)
-    if sub:
-        problems.extend(sub)
-        return None
     try:
         return parse_attrs(cls, table, key)
     except ConfigError as exc:

@@ -139,13 +139,11 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
-def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str]:
-    """Every unknown key and wrong type in ``mapping`` for attrs class ``cls``."""
-    problems: list[str] = []
-    if not isinstance(mapping, Mapping):
-        return [f"{path}: expected a table, got {type(mapping).__name__}"]
+def _key_problems(cls: type, mapping: Mapping[str, Any], path: str) -> dict[str, str]:
+    """``{key: problem}`` for every unknown key and wrong type in ``mapping``."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in attrs.fields(cls) if f.init}
+    problems: dict[str, str] = {}
     for key, value in mapping.items():
         where = f"{path}.{key}" if path else key
         if key not in fields:
@@ -153,35 +151,51 @@ def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str
             close = difflib.get_close_matches(key, list(fields), n=1)
             if close:
                 msg += f" (did you mean {close[0]!r}?)"
-            problems.append(msg)
+            problems[key] = msg
             continue
         tp = hints.get(key, Any)
         if not _type_ok(value, tp):
-            problems.append(
-                f"{where}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}"
-            )
+            problems[key] = (
+                f"{where}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
     return problems
 
 
+def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str]:
+    """Every problem of ``mapping`` as keyword arguments of attrs class ``cls``: unknown keys,
+    wrong types, and values that fail their field's own validator (all at once, each with
+    its dotted path)."""
+    if not isinstance(mapping, Mapping):
+        return [f"{path}: expected a table, got {type(mapping).__name__}"]
+    problems = _key_problems(cls, mapping, path)
+    for f in attrs.fields(cls):
+        if f.name not in mapping or f.name in problems or f.validator is None:
+            continue
+        value = _coerce(typing.get_type_hints(cls).get(f.name), mapping[f.name])
+        if f.converter is not None:
+            try:
+                value = f.converter(value)
+            except (TypeError, ValueError) as exc:
+                problems[f.name] = f"{path}.{f.name}: {exc}"
+                continue
+        try:
+            f.validator(None, f, value)
+        except (TypeError, ValueError) as exc:
+            problems[f.name] = f"{path}.{f.name}: {exc}"
+    return list(problems.values())
+
+
+def _coerce(tp: Any, value: Any) -> Any:
+    return tuple(value) if typing.get_origin(tp) is tuple and isinstance(value, list) else value
+
+
 def parse_attrs(cls: type, mapping: Mapping[str, Any], path: str) -> Any:
+    """Build ``cls(**mapping)``, or raise :class:`ConfigError` listing every problem."""
     problems = attrs_problems(cls, mapping, path)
     if problems:
         raise ConfigError(problems)
     hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for k, v in mapping.items():
-        if typing.get_origin(hints.get(k)) is tuple and isinstance(v, list):
-            v = tuple(v)
-        kwargs[k] = v
+    kwargs = {k: _coerce(hints.get(k), v) for k, v in mapping.items()}
     try:
         return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        # report every field that fails its own validator, each with its dotted path
-        problems = []
-        for f in attrs.fields(cls):
-            if f.name in kwargs and f.validator is not None:
-                try:
-                    f.validator(None, f, kwargs[f.name])
-                except (TypeError, ValueError) as field_exc:
-                    problems.append(f"{path}.{f.name}: {field_exc}")
-        raise ConfigError(problems or [f"{path}: {exc}"]) from None
+    except (TypeError, ValueError) as exc:  # a check across fields (__attrs_post_init__)
+        raise ConfigError([f"{path}: {exc}"]) from None

@@ -37,6 +37,24 @@ class Learner(abc.ABC):
     def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
         """The enabled action of highest value (ties: the lowest index)."""
 
+    def action_probabilities(self, observation, enabled: Sequence[int] | None = None,
+                             temperature: float = 1.0) -> np.ndarray:
+        """The Boltzmann policy ``pi(a | s) ~ exp(Q(s, a) / temperature)`` over the enabled
+        actions (0 for the others), computed stably (max subtracted): finite, positive on the
+        enabled actions and summing to one for any finite values. ``temperature`` > 0 is in
+        reward units, as in the policy evidence source."""
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        q = np.asarray(self.action_values(observation), dtype=float)
+        idx = np.arange(len(q)) if enabled is None else np.asarray(list(enabled), dtype=np.intp)
+        if idx.size == 0:
+            raise ValueError("no enabled action: a policy needs at least one")
+        z = q[idx] / temperature
+        w = np.exp(z - z.max())
+        p = np.zeros(len(q))
+        p[idx] = w / w.sum()
+        return p
+
     @abc.abstractmethod
     def update(
         self,

@@ -233,6 +233,28 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
                  f"action values at {s}: {v}")
         _require(a.greedy_action(s, [0]) == 0, "greedy_action ignored the enabled set")
     done.append("finite action values; greedy choice only among enabled actions")
+
+    # finite and normalised also where a naive softmax would overflow (values scaled by 1e3);
+    # positive on every enabled action where the values differ by a few units
+    for scale in (1.0, 1e3):
+        a.load_state_dict({k: v * scale if np.issubdtype(v.dtype, np.floating) else v
+                           for k, v in perturbed.items()})
+        for s in states:
+            for enabled in (None, [0], [1], [0, 1]):
+                allowed = range(chain.action_space.n) if enabled is None else enabled
+                for temperature in (1e-3, 1.0, 50.0):
+                    p = np.asarray(a.action_probabilities(s, enabled, temperature), dtype=float)
+                    _require(p.shape == (chain.action_space.n,) and np.all(np.isfinite(p)),
+                             f"action probabilities at {s} (T={temperature}): {p}")
+                    _require(abs(p.sum() - 1.0) <= 1e-9,
+                             f"action probabilities at {s} sum to {p.sum()}, not 1")
+                    _require(all(p[i] == 0 for i in range(len(p)) if i not in allowed),
+                             f"a disabled action has probability > 0 at {s}: {p}")
+                    if scale == 1.0 and temperature >= 1.0:
+                        _require(all(p[i] > 0 for i in allowed),
+                                 f"an enabled action has probability 0 at {s} "
+                                 f"(T={temperature}): {p}")
+    done.append("action probabilities finite, positive on enabled actions, summing to one")
     return done
 
 

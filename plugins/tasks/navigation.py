@@ -127,12 +127,9 @@ class NavigationTask(Task):
     def __init__(self, capabilities=None, params: NavigationParams | None = None,
                  render_mode: str | None = None, **kwargs):
         if kwargs:
-            from capframe.registry import attrs_problems, parse_attrs
+            from capframe.registry import parse_attrs
 
             base = attrs.asdict(params or NavigationParams())
-            problems = attrs_problems(NavigationParams, kwargs, "NavigationTask")
-            if problems:
-                raise capframe.ConfigError(problems)
             params = parse_attrs(NavigationParams, {**base, **kwargs}, "NavigationTask")
         self.params = params or NavigationParams()
         super().__init__(capabilities)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from capframe.config import load_config
@@ -26,7 +27,7 @@ def test_every_task_passes_the_task_kit(name):
 
 @pytest.mark.parametrize("name", REG.names("learner"))
 def test_every_learner_passes_the_learner_kit(name):
-    assert len(check_learner(REG.get("learner", name))) == 4
+    assert len(check_learner(REG.get("learner", name))) == 5
 
 
 @pytest.mark.parametrize("name", REG.names("capability-model"))
@@ -101,3 +102,38 @@ def test_the_task_kit_catches_a_capability_that_changes_nothing():
     spec = attrs.evolve(REG.get("task", "navigation"), factory=_make_oblivious)
     with pytest.raises(AssertionError, match="'fast' changes neither"):
         check_task(spec)
+
+
+def test_the_learner_kit_catches_unnormalised_action_probabilities():
+    import attrs
+
+    from capframe_plugins.learners.tabular_q import TabularQ
+
+    class Unnormalised(TabularQ):
+        def action_probabilities(self, observation, enabled=None, temperature=1.0):
+            return np.full(self.n_actions, 0.9)  # finite and positive, but sums to 1.8
+
+    spec = attrs.evolve(REG.get("learner", "tabular-q"),
+                        factory=lambda params, task: Unnormalised(task.n_discrete_states,
+                                                                  task.action_space.n, params))
+    with pytest.raises(AssertionError, match="probabilities"):
+        check_learner(spec)
+
+
+def test_boltzmann_action_probabilities_of_known_values():
+    import math
+
+    from capframe_plugins.learners.tabular_q import TabularQ
+
+    q = TabularQ(1, 3)
+    q.load_state_dict({"q": np.array([[0.0, math.log(3.0), 5.0]]),
+                       "visits": np.zeros(1, dtype=np.int64)})
+    # exp(0) : exp(ln 3) = 1 : 3 among the first two; the third disabled
+    assert np.allclose(q.action_probabilities(0, [0, 1]), [0.25, 0.75, 0.0])
+    # temperature 2: weights 1 : sqrt(3)
+    assert np.allclose(q.action_probabilities(0, [0, 1], 2.0),
+                       [1 / (1 + 3 ** 0.5), 3 ** 0.5 / (1 + 3 ** 0.5), 0.0])
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        q.action_probabilities(0, None, 0.0)
+    with pytest.raises(ValueError, match="no enabled action"):
+        q.action_probabilities(0, [])

@@ -197,3 +197,26 @@ def test_range_errors_are_reported_per_field(tmp_path):
         "agent.k: k must lie in [0, 1], got -1",
         "agent.prior: prior must lie strictly between 0 and 1, got 1.0",
     ]
+
+
+def test_type_and_range_errors_in_one_section_are_reported_together(tmp_path):
+    # a wrong type must not hide a range error in a sibling field (all problems at once)
+    path = _write(tmp_path, textwrap.dedent("""
+        [experiment]
+        trials = "many"
+        episodes = -3
+        agents = ["rl", "dqn-agent"]
+
+        [task]
+        name = "navigation"
+        door_open_p = 2.0
+    """))
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    problems = exc.value.problems
+    assert problems[0] == "experiment.trials: expected int, got str 'many'"
+    assert "experiment.episodes: episodes must be >= 1, got -3" in problems
+    assert any(p.startswith("experiment.agents:") and "choose from ['rl', 'rlc', 'rlc-kexp']"
+               in p for p in problems)
+    assert any(p.startswith("task.door_open_p:") for p in problems), problems
+    assert len(problems) == 4
