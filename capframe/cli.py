@@ -41,6 +41,8 @@ def plugins() -> None:
             click.echo(f"  {'':<14} from {spec.provider}")
     for provider, cause in reg.broken:
         click.echo(f"broken plugin: {provider}: {cause}", err=True)
+    for kind, name in reg.conflicts:
+        click.echo(f"conflict: {reg.conflict_message(kind, name)}", err=True)
 
 
 def _load(config: str, overrides: tuple[str, ...]):

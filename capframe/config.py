@@ -12,7 +12,7 @@ from typing import Any
 import attrs
 
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
-from capframe.errors import ConfigError, UnknownComponentError
+from capframe.errors import ConfigError, PluginError, UnknownComponentError
 from capframe.registry import ComponentSpec, Registry, parse_attrs
 from capframe.validators import at_least_one, non_negative, one_of
 
@@ -92,7 +92,7 @@ def _component(registry: Registry, kind: str, table: Any, path: str, default: st
         return None
     try:
         spec = registry.get(kind, name)
-    except UnknownComponentError as exc:
+    except (UnknownComponentError, PluginError) as exc:
         problems.append(f"{path}.name: {exc}")
         return None
     try:

@@ -7,7 +7,9 @@ Environment switches:
   (the built-in plugins), like pytest's ``PYTEST_DISABLE_PLUGIN_AUTOLOAD``.
 
 Otherwise a broken third-party plugin gives a warning and is reported, with its distribution
-and entry point, when a run asks for a name it might have provided.
+and entry point, when a run asks for a name it might have provided; a name claimed by two
+plugins gives a warning, and an error naming both (distribution and entry point) when a run
+asks for it.
 """
 
 from __future__ import annotations
@@ -29,6 +31,10 @@ OWN_DISTRIBUTION = "capframe"
 
 class PluginLoadWarning(UserWarning):
     """A plugin failed to load and was skipped."""
+
+
+class PluginConflictWarning(PluginLoadWarning):
+    """Two plugins claim one name; the name is unusable until one goes."""
 
 
 def _flag(name: str) -> bool:
@@ -94,6 +100,7 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
 def build_registry(extra_plugins=()) -> Registry:
     """Call every registration hook and collect the component records by kind."""
     pm, providers, broken = get_plugin_manager(extra_plugins)
+    strict = _flag("CAPFRAME_STRICT_PLUGINS")
     registry = Registry()
     registry.broken = broken
     for kind, hook_name in HOOK_FOR_KIND.items():
@@ -112,7 +119,11 @@ def build_registry(extra_plugins=()) -> Registry:
                     raise PluginError(
                         f"{provider}: {hook_name}() returned {spec!r}; expected "
                         f"ComponentSpec(kind={kind!r}, ...)")
-                registry.add(_with_provider(spec, provider))
+                registry.add(_with_provider(spec, provider),
+                             on_conflict="raise" if strict else "defer")
+    for kind, name in registry.conflicts:
+        warnings.warn(registry.conflict_message(kind, name) + "; runs that use it will fail",
+                      PluginConflictWarning, stacklevel=2)
     return registry
 
 

@@ -69,16 +69,31 @@ class Registry:
         self._by_kind: dict[str, dict[str, ComponentSpec]] = {k: {} for k in KINDS}
         self.broken: list[tuple[str, str]] = []
         """``(provider, cause)`` of plugins that failed to load (reported when needed)."""
+        self.conflicts: dict[tuple[str, str], list[str]] = {}
+        """``(kind, name) -> providers`` of names claimed more than once (see :meth:`add`)."""
 
-    def add(self, spec: ComponentSpec) -> None:
+    def add(self, spec: ComponentSpec, *, on_conflict: str = "raise") -> None:
+        """Add a component. A name already taken in its kind raises :class:`PluginError`
+        naming both providers (``on_conflict="raise"``), or (``"defer"``, what discovery
+        does) is recorded: the name then stays unusable, :meth:`get` raises that error, and
+        runs that do not need it are not affected."""
         table = self._by_kind[spec.kind]
         if spec.name in table:
             other = table[spec.name]
-            raise PluginError(
-                f"{spec.kind} name {spec.name!r} is claimed twice: by {other.provider} and by "
-                f"{spec.provider}; uninstall one of them or rename a component"
-            )
+            key = (spec.kind, spec.name)
+            providers = self.conflicts.setdefault(key, [other.provider])
+            providers.append(spec.provider)
+            error = PluginError(self.conflict_message(*key))
+            if on_conflict == "raise":
+                del self.conflicts[key]
+                raise error
+            return
         table[spec.name] = spec
+
+    def conflict_message(self, kind: str, name: str) -> str:
+        providers = self.conflicts[(kind, name)]
+        return (f"{kind} name {name!r} is claimed twice: by {' and by '.join(providers)}; "
+                "uninstall one of them or rename a component")
 
     def names(self, kind: str) -> list[str]:
         return sorted(self._by_kind[kind])
@@ -91,6 +106,8 @@ class Registry:
         if kind not in self._by_kind:
             raise UnknownComponentError(f"unknown component kind {kind!r}; kinds: {list(KINDS)}")
         table = self._by_kind[kind]
+        if (kind, name) in self.conflicts:
+            raise PluginError(self.conflict_message(kind, name))
         if name in table:
             return table[name]
         raise UnknownComponentError(unknown_name_message(kind, name, sorted(table), self.broken))

@@ -50,14 +50,31 @@ def test_same_name_in_different_kinds_is_fine():
     assert reg.names("task") == ["thing"] and reg.names("learner") == ["thing"]
 
 
-def test_duplicate_with_a_builtin_plugin_names_both():
+def test_a_taken_name_warns_and_fails_only_the_runs_that_need_it(monkeypatch):
+    from capframe.plugins import PluginConflictWarning
+
+    monkeypatch.delenv("CAPFRAME_STRICT_PLUGINS", raising=False)
     dup = _plugin_module("dup_plugin", capframe_register_tasks=[_spec(name="navigation")])
+    with pytest.warns(PluginConflictWarning, match="'navigation' is claimed twice"):
+        reg = build_registry(extra_plugins=[dup])
+    assert reg.get("learner", "tabular-q").name == "tabular-q"  # other runs unaffected
     with pytest.raises(PluginError) as exc:
-        build_registry(extra_plugins=[dup])
+        reg.get("task", "navigation")
     msg = str(exc.value)
     assert "'navigation'" in msg
     assert "capframe_plugins.tasks.navigation" in msg  # the built-in provider
     assert "in-process plugin 'dup_plugin'" in msg
+    with pytest.raises(ConfigError, match="claimed twice"):  # a config that needs it
+        from capframe.config import config_from_mapping
+
+        config_from_mapping({"task": {"name": "navigation"}}, registry=reg)
+
+
+def test_strict_switch_makes_a_taken_name_fatal_at_discovery(monkeypatch):
+    monkeypatch.setenv("CAPFRAME_STRICT_PLUGINS", "1")
+    dup = _plugin_module("dup_plugin", capframe_register_tasks=[_spec(name="navigation")])
+    with pytest.raises(PluginError, match="claimed twice.*in-process plugin 'dup_plugin'"):
+        build_registry(extra_plugins=[dup])
 
 
 def test_unknown_name_suggests_the_closest():
