@@ -60,6 +60,12 @@ def _register_gymnasium_ids() -> None:
             entry_point="capframe_plugins.tasks.navigation:NavigationTask",
             max_episode_steps=None,
         )
+    if "capframe/Manipulation-v0" not in gymnasium.registry:
+        gymnasium.register(
+            id="capframe/Manipulation-v0",
+            entry_point="capframe_plugins.tasks.manipulation:ManipulationTask",
+            max_episode_steps=None,
+        )
 
 
 _register_gymnasium_ids()
