@@ -89,6 +89,7 @@ observation is the real board (``MultiDiscrete([4] * 9)``).
 from __future__ import annotations
 
 import functools
+from typing import ClassVar
 
 import attrs
 import gymnasium as gym
@@ -156,8 +157,7 @@ def grouping(board) -> int:
                 if not seen[n] and board[n] == c:
                     seen[n] = True
                     stack.append(n)
-        if size > best[c]:
-            best[c] = size
+        best[c] = max(best[c], size)
     return best[1] + best[2] + best[3]
 
 
@@ -251,7 +251,7 @@ class ManipulationParams:
 class ManipulationTask(Task):
     """Tidy a 3x3 board with a person; see the module docstring for every rule."""
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata: ClassVar[dict] = {"render_modes": ["ansi"]}
     capability_names = ("color", "swap")
     action_names = (
         "place_red", "place_orange", "place_blue",
@@ -427,7 +427,7 @@ class ManipulationTask(Task):
             raise ValueError(
                 f"not a board of this task: {cells} (need 9 slots of 0..3 with at most 2 red, "
                 "4 orange, 3 blue objects and at most 2 empty slots)")
-        return index[code]
+        return index[encode(cells)]
 
     def render(self):
         sym = ".ROB"
