@@ -71,10 +71,12 @@ Rewards and episodes
 --------------------
 -1 a robot placement, -0.1 a request, -5 a robot swap; an extra -10 when the step (the robot's
 action and the person's turn) leaves the layout unchanged; +80 on reaching a goal layout, which
-ends the episode (``terminated``). Time limit ``max_steps`` = 50 *(capframe)*: a robot working
-alone needs at most 2 placements and, measured over all starts, at most 7 planned swaps; the
-limit leaves room for the paper's epsilon = 0.6 exploration (most exploratory steps are no-ops or
-undo progress) while keeping a lost episode's cost bounded (50 x -15 at worst).
+ends the episode (``terminated``). Time limit ``max_steps`` = 50 *(capframe)*. Measured: from
+every board the robot alone reaches a goal within at most 4 of its own actions (3 from most
+boards; the planner's choices, ties taken the best way), so the limit never binds a sensible policy; with the paper's epsilon = 0.6 exploration
+around the random-capability policy episodes last 4.7-4.9 steps on average (99th percentile
+13-15) and none of 8,000 reached the limit; a purely random robot is cut off in 0.6-2.3 % of
+episodes. It keeps a lost episode's cost bounded (50 x -15 at worst).
 
 State index
 -----------

@@ -349,6 +349,44 @@ def test_time_limit_truncates_at_50_steps():
     assert tr and not te
 
 
+def test_the_robot_alone_solves_every_board_well_within_the_time_limit():
+    """Shortest paths over the planner's moves (place_X, swap_X_Y, any of the tied best slots),
+    by Bellman-Ford over the 5,400 symmetry classes: every board reaches a goal in at most 4
+    robot actions, far below ``max_steps`` (the module docstring's justification)."""
+    phi, _, index, n, canonical = m.tables()
+
+    def successors(code):
+        b = m.decode(code)
+        out = set()
+        for col in (1, 2, 3):
+            if b.count(col) < m.COUNTS[col] and 0 in b:
+                cands = [code + col * m.P4[i] for i in range(9) if b[i] == 0]
+                top = max(phi[c] for c in cands)
+                out |= {index[c] for c in cands if phi[c] == top}
+        for x, y in m.PAIRS:
+            cands = [code + (y - x) * (m.P4[i] - m.P4[j])
+                     for i in range(9) for j in range(9) if b[i] == x and b[j] == y]
+            if cands:
+                top = max(phi[c] for c in cands)
+                out |= {index[c] for c in cands if phi[c] == top}
+        return out
+
+    succ = [successors(c) for c in canonical]
+    inf = 10 ** 9
+    dist = [0 if phi[c] == 9 else inf for c in canonical]
+    changed = True
+    while changed:
+        changed = False
+        for k in range(n):
+            if dist[k]:
+                d = 1 + min((dist[j] for j in succ[k]), default=inf)
+                if d < dist[k]:
+                    dist[k], changed = d, True
+    assert max(dist) == 4 < ManipulationParams().max_steps
+    assert sum(d == 0 for d in dist) == len({index[m.encode(b)] for b in all_full_boards()
+                                             if grouped(list(b))})
+
+
 # ------------------------------------------------------------------------------------------
 # the person
 # ------------------------------------------------------------------------------------------
@@ -632,3 +670,21 @@ def test_both_configs_are_the_papers_parameters():
         assert cfg.experiment.plot_combinations == ("none", "swap")
     full = load_config(REPO / "configs" / "manipulation.toml")
     assert full.experiment.trials == 20 and full.experiment.agents == ("rl", "rlc", "rlc-kexp")
+
+
+@pytest.mark.slow
+def test_full_scale_manipulation(tmp_path):
+    """configs/manipulation.toml (about 5 minutes on 2 cores): each capability changes the
+    pre-trained policies (asks only in the policies with ``swap``), their returns are ordered
+    by capability, and in early episodes RLC k-exp beats RLC and RL (paper Fig. 8)."""
+    cfg = load_config(REPO / "configs" / "manipulation.toml")
+    summary = run_experiment(cfg, tmp_path / "full", plots=False, log=lambda s: None)
+    g = summary["bank_greedy_returns"]
+    assert g["color+swap"]["color+swap"] > g["swap"]["swap"] > g["none"]["none"]
+    assert g["color+swap"]["color+swap"] > g["color"]["color"]
+    bank = np.load(tmp_path / "full" / "bank.npz", allow_pickle=False)
+    asks = {c: float(np.mean(bank[f"combination{c}.q"].argmax(axis=1) >= ASK_RO))
+            for c in range(4)}
+    assert asks[NONE] == asks[COLOR] == 0.0 and asks[SWAP] > 0.1 and asks[BOTH] > 0.1
+    early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
+    assert early["rlc-kexp"] > early["rlc"] and early["rlc-kexp"] > early["rl"], early
