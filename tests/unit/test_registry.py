@@ -66,7 +66,8 @@ def test_unknown_name_suggests_the_closest():
         reg.get("task", "navigaton")
     msg = str(exc.value)
     assert "did you mean 'navigation'?" in msg
-    assert "registered task names: navigation" in msg
+    listed = msg.split("registered task names: ")[1].split(" (")[0].split(", ")
+    assert "navigation" in listed and listed == reg.names("task")  # every task, sorted
     with pytest.raises(UnknownComponentError, match="did you mean 'tabular-q'"):
         reg.get("learner", "tabular_q")
     with pytest.raises(UnknownComponentError) as exc:
