@@ -186,6 +186,37 @@ def test_state_index_is_invariant_under_the_eight_symmetries():
         assert len(images) in (1, 2, 4, 8)
 
 
+def test_transitions_are_equivariant_so_the_symmetry_reduced_index_is_exact():
+    """From a board and from its mirror image / rotation every action leads to the same
+    distribution over next state indices (and the same rewards): the quotient by the 8
+    symmetries loses nothing. Frequencies agree within 4 binomial standard errors of their
+    difference."""
+    n = 600
+    for board, caps in (("RB. OOR OBO", "color+swap"), ("ROB OOB ROB", "swap"),
+                        ("BRO ROB OBO", "color+swap")):
+        b = B(board)
+        for perm in (m.SYMMETRIES[1], m.SYMMETRIES[5]):  # a rotation, a reflection
+            img = [0] * 9
+            for i, c in enumerate(b):
+                img[perm[i]] = c
+            for a in range(9):
+                counts = []
+                for start, seed in ((b, 1), (img, 2)):
+                    task = task_at(board, caps=caps)
+                    task._rng.seed(seed)
+                    out = Counter()
+                    for _ in range(n):
+                        task.set_board(start)
+                        task.t = 0
+                        out[task.step_index(a)[:2]] += 1
+                    counts.append(out)
+                assert set(counts[0]) == set(counts[1]), (board, a)
+                for key in counts[0]:
+                    p = (counts[0][key] + counts[1][key]) / (2 * n)
+                    diff = abs(counts[0][key] - counts[1][key]) / n
+                    assert diff <= 4 * math.sqrt(2 * p * (1 - p) / n) + 1e-9, (board, a, key)
+
+
 # ------------------------------------------------------------------------------------------
 # the goal predicate (Fig. 4)
 # ------------------------------------------------------------------------------------------
