@@ -203,7 +203,7 @@ def _largest_groups(boards: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def tables():
-    """Module-level lookup tables, built once per process (vectorised, well under a second),
+    """Module-level lookup tables, built once per process (vectorised, about a second),
     as lists indexed by board code (``-1`` where the code is not a board of this task):
     ``phi``, ``phi`` as a person without ``color`` sees it (red merged into orange) and the
     state index (the board's class under the 8 symmetries). Returns

@@ -641,9 +641,10 @@ def optimal_first_action(board: str, combination: int, episodes: int = 2000, see
 
 @pytest.fixture(scope="module")
 def first_actions():
-    """Greedy first action per combination from a board three swaps from a goal, where a
-    request saves far more than its risk costs (one swap from a goal the margin between asking
-    and swapping is a fraction of a reward unit: a failed request costs a discounted step)."""
+    """Greedy first action per combination from a board two robot swaps from a goal, where
+    requests save more than their risk costs. (One swap from a goal, "ROR OOO BBB", asking and
+    swapping are worth nearly the same, since a failed request costs a discounted step: such
+    short pre-runs chose either, depending on the seed.)"""
     board = "BRO ROB OBO"
     return {c: optimal_first_action(board, c) for c in (NONE, COLOR, SWAP, BOTH)}
 
