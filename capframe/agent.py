@@ -105,6 +105,8 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
     greedy = learner.greedy_action
     update = learner.update
     step = task.step_index
+    # what a detector sees, asked for only when a source reads it (Task.cues)
+    cues = task.cues if session is not None and session.wants_extras else None
     for ep in range(episodes):
         eps = params.epsilon_at(ep)
         s = task.reset_index()
@@ -132,7 +134,7 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
             else:
                 informative = True
             if session is not None and not explore and informative:
-                if session.observe(s, a, False, choices):
+                if session.observe(s, a, False, choices, cues() if cues else None):
                     enabled = session.enabled_actions
                     updates += 1
                     if updates % record_every == 0:

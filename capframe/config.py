@@ -46,6 +46,10 @@ class ExperimentParams:
     combinations with an absent capability."""
     record_every: int = attrs.field(default=1, validator=at_least_one)
     """Write the marginals after every this many posterior updates."""
+    record_contributions: bool = False
+    """Write ``contributions.csv``: per update, source and capability, the marginal before
+    the update, with that source's term alone, and after all sources (which source moved
+    which capability)."""
 
 
 @attrs.frozen
@@ -53,6 +57,33 @@ class Component:
     name: str
     spec: ComponentSpec
     params: Any
+    enabled: bool = True
+    """Evidence sources only: ``false`` keeps the table in the config but leaves the source out."""
+    weight: float = 1.0
+    """Evidence sources only: tempering, the session multiplies the source's log-likelihood
+    by it (``log post = log prior + sum_s w_s L_s``)."""
+
+
+FUSION_KEYS = ("enabled", "weight")
+"""Keys every ``[[evidence]]`` table accepts, handled by the session for any source."""
+
+
+def _fusion_controls(table: Any, path: str, problems: list[str]) -> tuple[Any, bool, float]:
+    """Split the fusion keys off an ``[[evidence]]`` table: ``(rest, enabled, weight)``."""
+    if not isinstance(table, Mapping):
+        return table, True, 1.0
+    rest = dict(table)
+    enabled = rest.pop("enabled", True)
+    weight = rest.pop("weight", 1.0)
+    if not isinstance(enabled, bool):
+        problems.append(f"{path}.enabled: expected true or false, got {enabled!r}")
+        enabled = True
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or \
+            not 0.0 < weight < float("inf"):
+        problems.append(f"{path}.weight: expected a positive, finite number (1 = untempered; "
+                        f"below 1 trusts the source less), got {weight!r}")
+        weight = 1.0
+    return rest, enabled, float(weight)
 
 
 @attrs.frozen
@@ -153,13 +184,18 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
         problems.append("evidence: expected an array of tables ([[evidence]] name = ...)")
         ev_tables = []
     for i, t in enumerate(ev_tables):
+        t, enabled, weight = _fusion_controls(t, f"evidence[{i}]", problems)
         c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
         if c is not None:
-            evidence.append(c)
+            evidence.append(attrs.evolve(c, enabled=enabled, weight=weight))
     if experiment is not None and not evidence and not ev_tables and \
             any(a != "rl" for a in experiment.agents):
         problems.append("evidence: empty, so the rlc agents would never update their estimate; "
                         "add [[evidence]] name = \"policy\" or run only agent \"rl\"")
+    elif experiment is not None and evidence and not any(c.enabled for c in evidence) and \
+            any(a != "rl" for a in experiment.agents):
+        problems.append("evidence: every source has enabled = false, so the rlc agents would "
+                        "never update their estimate; enable one or run only agent \"rl\"")
     if task is not None and experiment is not None:
         space_names = task.spec.factory(task.params).capability_space
         for field in ("combinations", "plot_combinations"):

@@ -32,6 +32,8 @@ from capframe.session import Session
 
 RETURNS_HEADER = ("agent", "trial", "combination", "episode", "return")
 ESTIMATES_HEADER = ("agent", "trial", "combination", "step", "capability", "probability")
+CONTRIBUTIONS_HEADER = ("agent", "trial", "combination", "step", "source", "capability",
+                        "before", "alone", "after")
 
 
 # ------------------------------------------------------------------------------------------
@@ -140,9 +142,12 @@ def _init_worker(cfg, bank_path):
     _WORKER["bank"] = load_bank(cfg, bank_path)
 
 
-def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int
+def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int,
+            contributions: dict[str, list[tuple]] | None = None
             ) -> dict[str, tuple[list[float], list[tuple[int, tuple[float, ...]]]]]:
-    """All agents on one trial of one combination: agent -> (returns, estimates)."""
+    """All agents on one trial of one combination: agent -> (returns, estimates). With a
+    ``contributions`` dict, each rlc agent's per-source contributions are recorded into it
+    as ``agent -> [(step, source, capability, before, alone, after)]``."""
     space = bank.space
     results = {}
     for agent in cfg.experiment.agents:
@@ -158,12 +163,21 @@ def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int
             log_prior = space.independent_log_prior(a.prior)
             model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space,
                                                       log_prior=log_prior)
-            sources = [c.spec.factory(c.params) for c in cfg.evidence]
-            session = Session.from_task(task, model, sources, bank=bank, threshold=a.threshold,
-                                        batch_length=a.batch_length)
+            used = [c for c in cfg.evidence if c.enabled]
+            sources = [c.spec.factory(c.params) for c in used]
+            session = Session.from_task(
+                task, model, sources, bank=bank, threshold=a.threshold,
+                batch_length=a.batch_length, weights=[c.weight for c in used],
+                rng=seeding.numpy_rng(cfg.seed, seeding.EVIDENCE, trial, combo, agent_idx),
+                record_contributions=contributions is not None)
         res = run_online(task, learner, session, bank, cfg.agent, cfg.experiment.episodes, rng,
                          guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every)
         results[agent] = (res.returns, res.estimates)
+        if contributions is not None and session is not None:
+            contributions[agent] = [
+                (c["step"], c["source"], name, float(c["before"][j]), float(c["alone"][j]),
+                 float(c["after"][j]))
+                for c in session.contributions for j, name in enumerate(space.names)]
     return results
 
 
@@ -193,10 +207,16 @@ def _read_part(part: Path, names) -> dict:
 def _trial_job(args):
     trial, combo, part = args
     cfg, bank = _WORKER["cfg"], _WORKER["bank"]
-    results = run_job(cfg, bank, trial, combo)
-    rows = _job_rows(results, trial, bank.space.combination_name(combo), bank.space.names)
-    _write_part(part, rows)
-    return trial, combo, results
+    contributions = {} if cfg.experiment.record_contributions else None
+    results = run_job(cfg, bank, trial, combo, contributions)
+    cname = bank.space.combination_name(combo)
+    rows = _job_rows(results, trial, cname, bank.space.names)
+    contribution_rows = None
+    if contributions is not None:
+        contribution_rows = [(agent, trial, cname, *r) for agent, rs in contributions.items()
+                             for r in rs]
+    _write_part(part, rows, contribution_rows)
+    return trial, combo, results, contribution_rows
 
 
 def _csv_bytes(header, rows) -> bytes:
@@ -208,9 +228,12 @@ def _csv_bytes(header, rows) -> bytes:
     return buf.getvalue().encode()
 
 
-def _write_part(part: Path, rows) -> None:
+def _write_part(part: Path, rows, contribution_rows=None) -> None:
     ret, est = rows
     # estimates first, returns last: the returns file marks the part complete
+    if contribution_rows is not None:
+        atomic_write_bytes(part.with_suffix(".contributions.csv"),
+                           _csv_bytes(CONTRIBUTIONS_HEADER, contribution_rows))
     atomic_write_bytes(part.with_suffix(".estimates.csv"), _csv_bytes(ESTIMATES_HEADER, est))
     atomic_write_bytes(part.with_suffix(".returns.csv"), _csv_bytes(RETURNS_HEADER, ret))
 
@@ -292,17 +315,21 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     log(f"running {len(jobs)} of {n_total} jobs ({len(cfg.experiment.agents)} agents each) "
         f"on {workers} worker(s)")
     done: dict[tuple[int, int], dict] = {}
+    contributed: dict[tuple[int, int], list] = {}
     if workers <= 1 or len(jobs) <= 1:
         _init_worker(cfg, bank_file)
         for j in jobs:
-            trial, combo, results = _trial_job(j)
+            trial, combo, results, crows = _trial_job(j)
             done[(trial, combo)] = results
+            contributed[(trial, combo)] = crows
     else:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_init_worker,
                                  initargs=(cfg, bank_file)) as ex:
             step = max(1, len(jobs) // 10)
-            for i, (trial, combo, results) in enumerate(ex.map(_trial_job, jobs, chunksize=1)):
+            for i, (trial, combo, results, crows) in enumerate(
+                    ex.map(_trial_job, jobs, chunksize=1)):
                 done[(trial, combo)] = results
+                contributed[(trial, combo)] = crows
                 if (i + 1) % step == 0 and i + 1 < len(jobs):
                     log(f"  {i + 1}/{len(jobs)} jobs done ({time.perf_counter() - t1:.0f} s)")
     t_online = time.perf_counter() - t1
@@ -330,6 +357,18 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
                      for n, m in zip(names, marg)]
     atomic_write_bytes(out / "returns.csv", _csv_bytes(RETURNS_HEADER, returns_rows))
     atomic_write_bytes(out / "estimates.csv", _csv_bytes(ESTIMATES_HEADER, estimate_rows))
+    if cfg.experiment.record_contributions:
+        rows = []
+        for trial in range(cfg.experiment.trials):
+            for combo in combos:
+                crows = contributed.get((trial, combo))
+                if crows is None:  # finished before an interruption
+                    part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
+                    crows = _read_csv(part.with_suffix(".contributions.csv"))
+                rows.extend(crows)
+        order = {a: i for i, a in enumerate(AGENTS)}
+        rows.sort(key=lambda r: order[r[0]])  # stable: agent, then trial and combination
+        atomic_write_bytes(out / "contributions.csv", _csv_bytes(CONTRIBUTIONS_HEADER, rows))
 
     from capframe.results import summarise
 
@@ -397,6 +436,8 @@ def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str)
             "experiment": attrs.asdict(cfg.experiment), "agent": attrs.asdict(cfg.agent),
             "pretrain": attrs.asdict(cfg.pretrain),
             "task": attrs.asdict(cfg.task.params), "learner": attrs.asdict(cfg.learner.params),
-            "evidence": [{"name": c.name, **attrs.asdict(c.params)} for c in cfg.evidence],
+            "evidence": [{"name": c.name, **attrs.asdict(c.params),
+                          "fusion": {"enabled": c.enabled, "weight": c.weight}}
+                         for c in cfg.evidence],
         },
     }

@@ -14,6 +14,7 @@ import numpy as np
 PRETRAIN = 0
 ENVIRONMENT = 1
 AGENT = 2
+EVIDENCE = 3
 
 
 def seed_sequence(root: int, purpose: int, *indices: int) -> np.random.SeedSequence:

@@ -29,7 +29,7 @@ class Session:
     def __init__(self, space: CapabilitySpace, requirements: np.ndarray, model: CapabilityModel,
                  sources: Sequence[EvidenceSource] = (), *, threshold: float = 0.5,
                  batch_length: int = 10, context: EvidenceContext | None = None,
-                 record_contributions: bool = False):
+                 record_contributions: bool = False, weights: Sequence[float] | None = None):
         if not 0.0 <= threshold <= 1.0:
             raise ConfigError(f"threshold d must lie in [0, 1], got {threshold!r}")
         if not isinstance(batch_length, int) or batch_length < 1:
@@ -42,6 +42,18 @@ class Session:
         self.n_actions = self.requirements.shape[0]
         self.model = model
         self.sources = list(sources)
+        if weights is None:
+            weights = [1.0] * len(self.sources)
+        weights = [float(w) for w in weights]
+        if len(weights) != len(self.sources) or not all(np.isfinite(w) and w > 0
+                                                          for w in weights):
+            raise ConfigError(f"weights must be one positive, finite number per evidence source "
+                              f"({len(self.sources)}), got {weights!r}")
+        self.weights = weights
+        """Tempering per source: ``log post = log prior + sum_s w_s L_s``."""
+        self._weighted = any(w != 1.0 for w in weights)
+        self.wants_extras = any(getattr(src, "uses_extras", False) for src in self.sources)
+        """Whether a source reads ``batch.extras`` (then pass the task's cues to observe)."""
         self.threshold = float(threshold)
         self.batch_length = batch_length
         self.record_contributions = record_contributions
@@ -58,16 +70,20 @@ class Session:
         """Non-exploratory pairs used as evidence so far (Alg. 1's ``j``)."""
         self.n_updates = 0
         self.contributions: list[dict[str, Any]] = []
-        """With ``record_contributions``: per update and source, the step and its L vector."""
+        """With ``record_contributions``: per update and source, ``step``, ``source``, its
+        weighted vector ``L``, the marginals ``before`` the update, ``alone`` (what the
+        marginals would be after this source's term alone) and ``after`` (all sources)."""
         self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
         self._refresh_mask()
 
     @classmethod
     def from_task(cls, task, model: CapabilityModel, sources: Sequence[EvidenceSource] = (),
-                  *, bank=None, **kwargs) -> "Session":
+                  *, bank=None, rng=None, **kwargs) -> "Session":
+        """A session for ``task``'s spaces; ``rng`` (a numpy Generator) reaches the sources
+        as ``context.rng``."""
         ctx = EvidenceContext(capability_space=task.capability_space,
                               n_actions=task.action_space.n, bank=bank, task=task,
-                              requirements=task.requirement_matrix)
+                              requirements=task.requirement_matrix, rng=rng)
         return cls(task.capability_space, task.requirement_matrix, model, sources,
                    context=ctx, **kwargs)
 
@@ -160,16 +176,31 @@ class Session:
         self._obs, self._actions, self._enabled, self._extras = [], [], [], []
         total = np.zeros(self.space.n_combinations)
         parts = []
-        for src in self.sources:
+        for i, src in enumerate(self.sources):
             ll = np.asarray(src.log_likelihood(batch), dtype=np.float64)
             self._check(ll, getattr(src, "name", type(src).__name__))
+            if self._weighted and self.weights[i] != 1.0:
+                ll = self.weights[i] * ll
             total = total + ll
             parts.append((src, ll))
+        before = self._marginals if self.record_contributions else None
+        log_prior = self.model.log_probabilities if self.record_contributions else None
         self._apply(total, "+".join(getattr(s, "name", "?") for s in self.sources))
         if self.record_contributions:
+            after = self._marginals
             for src, ll in parts:
-                self.contributions.append({"step": self.n_evidence,
-                                           "source": getattr(src, "name", "?"), "L": ll})
+                self.contributions.append({
+                    "step": self.n_evidence, "source": getattr(src, "name", "?"), "L": ll,
+                    "before": before, "alone": self._marginals_of(log_prior + ll),
+                    "after": after})
+
+    def _marginals_of(self, log_p: np.ndarray) -> np.ndarray:
+        """Marginals of an unnormalised log belief (what one source alone would make)."""
+        top = log_p.max()
+        if not np.isfinite(top):
+            return np.full(self.space.k, np.nan)
+        p = np.exp(log_p - top)
+        return p @ self.space.bits / p.sum()
 
     def add_evidence(self, log_likelihood: np.ndarray, source: str = "external") -> None:
         """Add a log-likelihood vector from outside (e.g. a detector), immediately."""

@@ -26,7 +26,9 @@ class EvidenceBatch:
     step: int = 0
     """Evidence pairs used before this batch (the x-axis of the paper's Fig. 5)."""
     extras: Sequence = ()
-    """Per-pair extra observations a source may use (e.g. what a detector sees)."""
+    """Per-pair extra observations a source may use: with a source that sets
+    ``uses_extras``, the task's :meth:`~capframe.interfaces.Task.cues` of the transition that
+    followed each action (``None`` where nothing was seen)."""
 
     @classmethod
     def of(cls, observations, actions, enabled, step: int = 0, extras=()) -> "EvidenceBatch":
@@ -55,6 +57,10 @@ class EvidenceContext:
     task: Any = None
     requirements: Any = None
     """``(n_actions, k)`` bool matrix of each action's required capabilities ``C(a)``."""
+    rng: Any = None
+    """A private ``numpy.random.Generator`` for sources that simulate noise (a simulated
+    detector); the experiment seeds one per trial, combination and agent. ``None`` outside an
+    experiment: such a source then seeds its own from its parameters."""
 
 
 class EvidenceSource(abc.ABC):
@@ -65,6 +71,9 @@ class EvidenceSource(abc.ABC):
     """
 
     name: str = "evidence"
+    uses_extras: bool = False
+    """Set True when the source reads ``batch.extras``: only then does the agent ask the
+    task for its cues at every evidence step (the default path stays free of that cost)."""
 
     def bind(self, context: EvidenceContext) -> None:
         """Receive the spaces and bank before the first batch."""

@@ -38,6 +38,18 @@ class Task(gym.Env, abc.ABC):
       :meth:`valid_actions` (a tuple, the same object for the same set). Learners and
       exploration then choose among actions that are both valid and enabled by the
       capability mask; ``info["action_mask"]`` carries them for gymnasium users.
+    * Optional cues, what an observer of the person (a camera and a detector) sees:
+      :meth:`cues` returns the cue of the transition just made by ``step``/``step_index``
+      (or of the ``reset``). The default is ``None``: the task shows nothing. A task that
+      shows something overrides it and sets ``has_cues = True``. The convention the
+      built-in ``vision`` source reads: a float array of length ``k`` in capability order,
+      ``1.0`` where the person just *displayed* capability ``j`` (walked fast, opened the
+      door), ``0.0`` where the situation called for it and they did not, ``NaN`` where this
+      step shows nothing about it. Cues are behaviour, not the hidden truth: a capable person
+      who slips shows ``0.0``. A task may instead return a camera frame (an array) for a
+      source built around a real detector callable. Cues are asked for only when an evidence
+      source reads them (``EvidenceSource.uses_extras``), at evidence steps; they reach the
+      source as ``EvidenceBatch.extras``.
     """
 
     capability_names: ClassVar[tuple[str, ...]] = ()
@@ -45,6 +57,7 @@ class Task(gym.Env, abc.ABC):
     action_requirements: ClassVar[tuple[tuple[str, ...], ...]] = ()
     n_discrete_states: int = 0
     has_action_validity: ClassVar[bool] = False
+    has_cues: ClassVar[bool] = False
 
     def __init__(self, capabilities: Any = None):
         self.capability_space = CapabilitySpace(self.capability_names)
@@ -124,6 +137,11 @@ class Task(gym.Env, abc.ABC):
     def valid_actions(self, state_index: int) -> tuple[int, ...] | None:
         """The actions valid in a state (only called when ``has_action_validity``); None
         means all of them."""
+        return None
+
+    def cues(self) -> Any:
+        """What an observer sees of the person at the transition just made (see the class
+        docstring); ``None`` (the default): nothing."""
         return None
 
     # -- to implement -----------------------------------------------------------------------
