@@ -43,6 +43,13 @@ Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
   noise is drawn by inversion, ``sigma * Phi^-1(u)`` with one uniform ``u`` per step, so
   the discrete fast path can round it by comparing ``u`` with precomputed quantiles
   instead of computing the normal deviate (same stream, same distribution, exact).
+* Cues (:meth:`NavigationTask.cues`, what a camera sees of the person; the paper has none,
+  so this is our model): ``fast`` is the person's gait, seen whenever they walk (the robot
+  moved, or they were behind): ``1`` for a fast step (they caught up), ``0`` for a slow
+  one, so a capable person shows ``0`` on their 5% slow steps. ``open`` is the person
+  reaching for the door, seen only when ``open_door`` is asked next to a closed door: ``1``
+  if they opened it, ``0`` if not (a refusal of a capable person too). Everything else is
+  ``NaN`` (not seen). Recording the cue costs one or two attribute writes per step.
 * Discretisation (:meth:`NavigationTask.discretize`) for tabular learners: cell (42) x
   rounded perceived distance clipped to 0..2 (3) x door states (4) = 504 states.
 """
@@ -123,6 +130,7 @@ class NavigationTask(Task):
     action_requirements = ((),) * 4 + (("fast",),) * 4 + (("open",),)
     n_discrete_states = WIDTH * HEIGHT * N_DIST * 4
     OPEN_DOOR = 8
+    has_cues = True
 
     def __init__(self, capabilities=None, params: NavigationParams | None = None,
                  render_mode: str | None = None, **kwargs):
@@ -249,6 +257,7 @@ class NavigationTask(Task):
         self.t = 0
         self._fast = self.person_has("fast")
         self._open = self.person_has("open")
+        self._gait, self._asked_at, self._opened = 0, -1, False
         self._perceive()
         return self._state_index()
 
@@ -259,16 +268,22 @@ class NavigationTask(Task):
         if action == 8:
             moved = 0
             closed = self._adjacent[self.cell] & ~self.door_bits
-            if closed and self._open and rng.random() >= p.refuse_p:
-                self.door_bits |= closed
+            if closed:
+                opened = self._open and rng.random() >= p.refuse_p
+                if opened:
+                    self.door_bits |= closed
+                self._asked_at, self._opened = self.t + 1, opened  # cue: asked at a door
         else:
             self.cell, moved = self._moves[self.cell][self.door_bits][action]
         # the person follows the trail
+        walked = moved or self.distance  # the person walks (a cue) unless both stand still
         if self._fast and rng.random() >= p.slow_step_p:
             self.distance = 0
+            self._gait = 2 if walked else 0
         else:
             d = self.distance + moved - 1
             self.distance = d if d > 0 else 0
+            self._gait = 1 if walked else 0
         if self.distance > 1:
             reward += p.distance_penalty
             self.distance = 0  # the robot waits until the person has caught up
@@ -283,6 +298,17 @@ class NavigationTask(Task):
         if d > 2 or (shift and (u >= shift[0][0] or u < 1.0 - shift[0][0])):
             d = self._bucket()  # |noise| >= 0.5 moves the rounding (never at sigma = 0.05)
         return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
+
+    def cues(self) -> np.ndarray:
+        """What a camera on the robot sees of the person at the last transition, as
+        ``[fast, open]`` (see the module docstring): the gait when the person walked, the
+        reaching for the door when asked at a closed one, NaN otherwise."""
+        cue = np.full(2, np.nan)
+        if self._gait:
+            cue[0] = float(self._gait == 2)
+        if self._asked_at == self.t:
+            cue[1] = float(self._opened)
+        return cue
 
     def valid_actions(self, state_index: int):
         return self._valid[state_index] if self.has_action_validity else None
