@@ -174,10 +174,13 @@ def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int,
                          guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every)
         results[agent] = (res.returns, res.estimates)
         if contributions is not None and session is not None:
+            # the updates estimates.csv records: every record_every-th (1-based)
+            per_update, every = max(1, len(sources)), cfg.experiment.record_every
             contributions[agent] = [
                 (c["step"], c["source"], name, float(c["before"][j]), float(c["alone"][j]),
                  float(c["after"][j]))
-                for c in session.contributions for j, name in enumerate(space.names)]
+                for i, c in enumerate(session.contributions)
+                if (i // per_update + 1) % every == 0 for j, name in enumerate(space.names)]
     return results
 
 
