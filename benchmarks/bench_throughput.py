@@ -10,6 +10,8 @@ of steps, and the ratio is reported (never an absolute time: machines are shared
   (``step_index``) and the list-based :class:`TabularQ`.
 * capframe + estimation: the ``rlc`` agent's loop, with a Session doing Eq. 4 updates every
   10 greedy steps.
+* the same with the vision source fused in (the task's cues at every evidence step and a
+  simulated detector per batch).
 
 Run: ``python benchmarks/bench_throughput.py [--steps N] [--repeats R]``
 """
@@ -29,6 +31,7 @@ from capframe.agent import AgentParams, PretrainParams, pretrain_policy, run_onl
 from capframe.bank import PolicyBank
 from capframe.session import Session
 from capframe_plugins.evidence.policy import PolicyEvidence
+from capframe_plugins.evidence.vision import VisionEvidence
 from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
 from capframe_plugins.models.joint import JointCapabilityModel
 from capframe_plugins.tasks.navigation import NavigationTask
@@ -72,7 +75,7 @@ def capframe_plain(steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def capframe_rlc(steps: int, seed: int) -> float:
+def capframe_rlc(steps: int, seed: int, vision: bool = False) -> float:
     task = NavigationTask(capabilities="fast+open")
     task.reset_index(seed=seed)
     space = task.capability_space
@@ -81,8 +84,9 @@ def capframe_rlc(steps: int, seed: int) -> float:
     for p in pols:
         p.load_state_dict({"q": rngq.normal(size=(task.n_discrete_states, 9))})
     bank = PolicyBank(space, task.action_names, pols, pols[3].copy())
+    sources = [PolicyEvidence()] + ([VisionEvidence()] if vision else [])
     session = Session.from_task(task, JointCapabilityModel(space, space.independent_log_prior(0.8)),
-                                [PolicyEvidence()], bank=bank)
+                                sources, bank=bank, rng=np.random.default_rng(seed))
     learner = bank.initial_policy("random")
     counting = _Counting(task, steps)
     t0 = time.perf_counter()
@@ -115,6 +119,9 @@ class _Counting:
             raise _Done
         return self.task.step_index(a)
 
+    def cues(self):
+        return self.task.cues()
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -122,11 +129,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     rows = {"baseline (gym.make + numpy Q)": [], "capframe Q-learning": [],
-            "capframe rlc (Q + estimation)": []}
+            "capframe rlc (Q + estimation)": [], "capframe rlc, policy + vision": []}
     for rep in range(args.repeats):  # interleaved, so drifts in machine load hit all alike
         rows["baseline (gym.make + numpy Q)"].append(baseline(args.steps, rep))
         rows["capframe Q-learning"].append(capframe_plain(args.steps, rep))
         rows["capframe rlc (Q + estimation)"].append(capframe_rlc(args.steps, rep))
+        rows["capframe rlc, policy + vision"].append(capframe_rlc(args.steps, rep, True))
     base = np.median(rows["baseline (gym.make + numpy Q)"])
     out = {}
     for name, v in rows.items():

@@ -31,7 +31,6 @@ import copy
 import csv
 import json
 import shutil
-import time
 import tomllib
 from collections import defaultdict
 from pathlib import Path
@@ -47,6 +46,9 @@ GOOD = {"mean_present": 1.0, "mean_absent": 0.0, "sd_present": 0.5, "sd_absent":
 """A good detector: d' = (1 - 0) / 0.5 = 2 per frame."""
 POOR = {"mean_present": 1.0, "mean_absent": 0.0, "sd_present": 5.0, "sd_absent": 5.0}
 """A near-chance detector: d' = 0.2 per frame."""
+MARGIN = 0.05
+"""The stated margin: fused with a near-chance detector, the accuracy area (fraction of runs
+right, averaged over the evidence steps) may fall at most this much below policy alone."""
 TEMPERED = 0.25
 """The policy evidence's weight in ``both-good-tempered``."""
 VARIANTS: dict[str, tuple[float, dict | None]] = {
@@ -104,7 +106,8 @@ def _logit(p: float) -> float:
 def source_shifts(path: Path, space, first: int = 10) -> dict[str, dict[str, float]]:
     """Mean log-odds shift of each capability's marginal by each source alone, over each
     run's first ``first`` recorded updates (where the estimate is decided), signed towards
-    the truth (positive: the source moved the capability the right way)."""
+    the truth (positive: the source moved the capability the right way), per source and
+    ``capability=truth`` (``fast=1``: persons with ``fast``)."""
     sums: dict = defaultdict(float)
     counts: dict = defaultdict(int)
     seen: dict = defaultdict(set)
@@ -118,20 +121,27 @@ def source_shifts(path: Path, space, first: int = 10) -> dict[str, dict[str, flo
                 steps.add(step)
             present = space.has(space.combination_index(combo), cap)
             shift = _logit(float(alone)) - _logit(float(before))
-            sums[(source, cap)] += shift if present else -shift
-            counts[(source, cap)] += 1
+            key = (source, f"{cap}={int(present)}")
+            sums[key] += shift if present else -shift
+            counts[key] += 1
     out: dict[str, dict[str, float]] = {}
     for (source, cap), total in sorted(sums.items()):
         out.setdefault(source, {})[cap] = total / counts[(source, cap)]
     return out
 
 
-def run_variants(config: str | Path, out: str | Path, *, workers: int = 2,
+def run_variants(config: str | Path | dict, out: str | Path, *, workers: int = 2,
                  variants=tuple(VARIANTS), horizon: int | None = None, every: int = 10,
-                 plots: bool = True, log=print) -> dict[str, Any]:
-    """Run every variant into ``out/NAME``; return (and write ``out/vision.json``) the table."""
-    config, out = Path(config), Path(out)
-    raw = tomllib.loads(config.read_text())
+                 plots: bool = True, run: bool = True, log=print) -> dict[str, Any]:
+    """Run every variant of ``config`` (a TOML path or its parsed dict) into ``out/NAME``;
+    return (and write ``out/vision.json``) the table. ``run=False`` only re-reads the
+    variants' finished runs in ``out`` (new tables and figures without new runs)."""
+    out = Path(out)
+    if isinstance(config, dict):
+        raw, config = config, "<dict>"
+    else:
+        config = Path(config)
+        raw = tomllib.loads(config.read_text())
     out.mkdir(parents=True, exist_ok=True)
     bank = None
     results: dict[str, Any] = {"config": str(config), "variants": {}}
@@ -139,10 +149,12 @@ def run_variants(config: str | Path, out: str | Path, *, workers: int = 2,
     for name in variants:
         cfg = config_from_mapping(variant_config(raw, name), source=f"{config} [{name}]")
         space = cfg.task.spec.factory(cfg.task.params).capability_space
-        t0 = time.perf_counter()
-        summary = run_experiment(cfg, out / name, workers=workers, bank_path=bank,
-                                 plots=False, log=lambda m: None)
-        wall = time.perf_counter() - t0
+        if run:
+            summary = run_experiment(cfg, out / name, workers=workers, bank_path=bank,
+                                     plots=False, log=lambda m: None)
+        else:
+            summary = json.loads((out / name / "summary.json").read_text())
+        wall = summary["wall_time_s"]["total"]
         bank = bank or out / name / "bank.npz"
         estimates = read_estimates(out / name, space.names)["rlc"]
         h = horizon or min(seq[-1][0] for seq in estimates.values())
@@ -187,11 +199,12 @@ def plot(curves, results, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, (grid, acc) in curves.items():
         color, ls = style.get(name, (None, "-"))
-        ax.plot(grid, acc, ls, color=color, label=name)
-    ax.set_xlabel("evidence pairs (non-exploratory steps)")
+        ax.plot(grid[1:], acc[1:], ls, color=color, label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("evidence pairs (non-exploratory steps, log scale)")
     ax.set_ylabel("fraction of runs with every capability right")
     ax.set_ylim(0, 1.02)
-    ax.legend(loc="lower right")
+    ax.legend(loc="lower right", fontsize=8)
     ax.set_title("navigation, rlc: policy evidence, vision, both")
     fig.tight_layout()
     paths = [out / "vision-accuracy.png"]
