@@ -114,6 +114,10 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
                  "20 seeded random rollouts: it cannot be estimated")
     done.append("each declared capability changes the dynamics or the rewards")
 
+    if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
+        _check_cues(spec, space, seed)
+        done.append("cues: declared, finite or NaN, and asking for them changes no rollout")
+
     total = 0.0
     env.reset_index(seed=seed)
     for _ in range(n_steps):
@@ -125,6 +129,34 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     _require(np.isfinite(total), "the total reward of the random run is not finite")
     done.append(f"{n_steps} random steps stay finite")
     return done
+
+
+def _check_cues(spec, space, seed: int) -> None:
+    """A task with cues: ``has_cues`` set, numeric cues (NaN for unseen), and the same seeded
+    rollout whether or not ``cues()`` is called after every step (a cue must not draw from
+    the task's generator)."""
+    probe = spec.factory(spec.params())
+    _require(getattr(probe, "has_cues", False),
+             f"{type(probe).__name__} overrides cues() but has_cues is False; set "
+             "has_cues = True so cue-reading evidence sources accept the task")
+    for c in range(space.n_combinations):
+        watched = spec.factory(spec.params(), capabilities=c)
+        plain = spec.factory(spec.params(), capabilities=c)
+        rng = np.random.default_rng(seed + c)
+        x, y = watched.reset_index(seed=seed), plain.reset_index(seed=seed)
+        for _ in range(300):
+            cue = watched.cues()
+            if cue is not None:
+                arr = np.asarray(cue, dtype=np.float64)
+                _require(not np.isinf(arr).any(),
+                         f"combination {c}: cue {cue!r} has inf; use NaN for not seen")
+            _require(x == y, f"combination {c}: asking for cues changed the rollout "
+                             "(does cues() draw from the task's random generator?)")
+            a = int(rng.integers(watched.action_space.n))
+            x, y = watched.step_index(a), plain.step_index(a)
+            if x[2] or x[3]:
+                x, y = watched.reset_index(), plain.reset_index()
+        _require(x == y, f"combination {c}: asking for cues changed the rollout")
 
 
 # ------------------------------------------------------------------------------------------
