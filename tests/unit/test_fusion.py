@@ -10,6 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 from capframe_plugins.models.joint import JointCapabilityModel
+from capframe_plugins.tasks.navigation import NavigationTask
 
 from capframe.agent import AgentParams, run_online
 from capframe.capabilities import CapabilitySpace
@@ -82,8 +83,6 @@ def test_contributions_show_which_source_moved_which_capability():
 
 
 def test_extras_are_asked_for_only_when_a_source_reads_them():
-    from capframe_plugins.tasks.navigation import NavigationTask
-
     class Spy(NavigationTask):
         calls = 0
 
@@ -162,3 +161,47 @@ def test_set_switches_a_source_off(tmp_path):
     cfg = load_config(path, overrides={"evidence.0.enabled": False, "evidence.1.weight": 0.5})
     assert [(c.name, c.enabled, c.weight) for c in cfg.evidence] == [
         ("policy", False, 1.0), ("vision", True, 0.5)]
+
+
+# ------------------------------------------------------------------------------------------
+# the task kit checks cues
+# ------------------------------------------------------------------------------------------
+
+
+def _nav_spec(cls):
+    from capframe_plugins.tasks.navigation import NavigationParams
+
+    from capframe.registry import ComponentSpec
+
+    return ComponentSpec(name="nav-variant", kind="task", params=NavigationParams,
+                         factory=lambda params, capabilities=None: cls(capabilities, params))
+
+
+def test_the_task_kit_checks_navigation_cues():
+    from capframe.testing import check_task
+
+    assert any(line.startswith("cues:") for line in check_task(_nav_spec(NavigationTask),
+                                                               n_steps=200))
+
+
+class Peeking(NavigationTask):  # module level: the kit pickles tasks
+    def cues(self):
+        return np.array([self._rng.random(), np.nan])  # consumes the dynamics' stream
+
+
+class Undeclared(NavigationTask):
+    has_cues = False
+
+
+def test_the_task_kit_catches_cues_that_draw_from_the_task_rng():
+    from capframe.testing import ConformanceError, check_task
+
+    with pytest.raises(ConformanceError, match="asking for cues changed the rollout"):
+        check_task(_nav_spec(Peeking), n_steps=10)
+
+
+def test_the_task_kit_wants_has_cues_with_cues():
+    from capframe.testing import ConformanceError, check_task
+
+    with pytest.raises(ConformanceError, match="overrides cues\\(\\) but has_cues is False"):
+        check_task(_nav_spec(Undeclared), n_steps=10)
