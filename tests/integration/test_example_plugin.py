@@ -60,6 +60,9 @@ def test_the_fresh_env_lists_the_example_components(fresh_env):
         line = next(i for i, ln in enumerate(out.splitlines()) if ln.strip().startswith(name))
         provider = out.splitlines()[line + 1]
         assert "capframe-example-plugin 0.1.0" in provider, provider
+    # the task passes the conformance kit there, the cue checks included
+    report = _run([str(python), "-m", "capframe.cli", "check", "task", "handover"]).stdout
+    assert "ok  cues: declared" in report
     # and it is not visible here: only the fresh environment has the distribution
     from capframe.plugins import build_registry
 
