@@ -42,7 +42,7 @@ class Task(gym.Env, abc.ABC):
       :meth:`cues` returns the cue of the transition just made by ``step``/``step_index``
       (or of the ``reset``). The default is ``None``: the task shows nothing. A task that
       shows something overrides it and sets ``has_cues = True``. The convention the
-      built-in ``vision`` source reads: a float array of length ``k`` in capability order,
+      built-in ``vision`` source reads: ``k`` floats (a tuple or an array) in capability order,
       ``1.0`` where the person just *displayed* capability ``j`` (walked fast, opened the
       door), ``0.0`` where the situation called for it and they did not, ``NaN`` where this
       step shows nothing about it. Cues are behaviour, not the hidden truth: a capable person

@@ -146,7 +146,17 @@ class DetectorModel:
     def __init__(self, params: VisionParams, k: int, names: Sequence[str] = ()):
         self.params = params
         self.k = k
-        self.values = params.per_capability(k, names)
+        self.values = v = params.per_capability(k, names)
+        with np.errstate(divide="ignore"):  # lapse 0: log 0 = -inf drops that term
+            self._keep, self._mix = math.log1p(-params.lapse), np.log(params.lapse)
+        if params.model == "gaussian":  # log N(s; m, sd) = -0.5 ((s - m) / sd)^2 + c
+            self._gauss = [(v[f"mean_{c}"], 1.0 / v[f"sd_{c}"],
+                            -np.log(v[f"sd_{c}"]) - 0.5 * math.log(2.0 * math.pi))
+                           for c in ("present", "absent")]
+        else:  # log P(fire | class), log P(quiet | class)
+            sens, spec = v["sensitivity"], v["specificity"]
+            self._fire = (np.log(sens), np.log1p(-spec))
+            self._quiet = (np.log1p(-sens), np.log(spec))
 
     def class_log_likelihoods(self, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(log P(s | present), log P(s | absent))``, each shaped like ``scores``
@@ -154,16 +164,15 @@ class DetectorModel:
         s = np.asarray(scores, dtype=np.float64)
         seen = ~np.isnan(s)
         s = np.where(seen, s, 0.0)
-        v, lapse = self.values, self.params.lapse
         if self.params.model == "gaussian":  # log densities: no underflow far in a tail
-            g1 = _normal_logpdf(s, v["mean_present"], v["sd_present"])
-            g0 = _normal_logpdf(s, v["mean_absent"], v["sd_absent"])
+            (m1, r1, c1), (m0, r0, c0) = self._gauss
+            z1, z0 = (s - m1) * r1, (s - m0) * r0
+            g1, g0 = c1 - 0.5 * z1 * z1, c0 - 0.5 * z0 * z0
         else:
             fire = s >= self.params.threshold
-            g1 = np.log(np.where(fire, v["sensitivity"], 1.0 - v["sensitivity"]))
-            g0 = np.log(np.where(fire, 1.0 - v["specificity"], v["specificity"]))
-        with np.errstate(divide="ignore"):  # lapse 0: log 0 = -inf drops that term
-            keep, mix = math.log1p(-lapse), np.log(lapse)
+            g1 = np.where(fire, self._fire[0], self._quiet[0])
+            g0 = np.where(fire, self._fire[1], self._quiet[1])
+        keep, mix = self._keep, self._mix
         l1 = np.logaddexp(keep + g1, mix + g0)
         l0 = np.logaddexp(keep + g0, mix + g1)
         return np.where(seen, l1, 0.0), np.where(seen, l0, 0.0)
@@ -178,11 +187,6 @@ class DetectorModel:
             return mean + sd * rng.standard_normal(displayed.shape)
         p_fire = np.where(displayed, v["sensitivity"], 1.0 - v["specificity"])
         return (rng.random(displayed.shape) < p_fire).astype(np.float64)
-
-
-def _normal_logpdf(x, mean, sd):
-    z = (x - mean) / sd
-    return -0.5 * z * z - np.log(sd) - 0.5 * math.log(2.0 * math.pi)
 
 
 class SimulatedDetector:
@@ -251,9 +255,8 @@ class VisionEvidence(EvidenceSource):
         k = self.model.k
         if not seen:
             return np.empty((0, k))
-        if self._batched:
-            scores = np.asarray(self._detect(np.stack([np.asarray(e) for e in seen])),
-                                dtype=np.float64)
+        if self._batched:  # np.array stacks equal-shaped cues (tuples or arrays) at once
+            scores = np.asarray(self._detect(np.array(seen)), dtype=np.float64)
         else:
             scores = np.array([np.asarray(self._detect(e), dtype=np.float64).reshape(-1)
                                for e in seen])

@@ -82,6 +82,8 @@ DOORS = ((2, 5), (4, 0))
 N_DIST = 3  # perceived distance buckets 0, 1, >=2
 
 _DIRS = ((0, 1), (1, 0), (0, -1), (-1, 0))  # north, east, south, west
+_NAN = float("nan")
+_GAIT_CUE = (_NAN, 0.0, 1.0)  # the cue of _gait: 0 did not walk, 1 slow step, 2 fast step
 
 
 def _cell(x: int, y: int) -> str:
@@ -299,16 +301,13 @@ class NavigationTask(Task):
             d = self._bucket()  # |noise| >= 0.5 moves the rounding (never at sigma = 0.05)
         return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
 
-    def cues(self) -> np.ndarray:
+    def cues(self) -> tuple[float, float]:
         """What a camera on the robot sees of the person at the last transition, as
-        ``[fast, open]`` (see the module docstring): the gait when the person walked, the
-        reaching for the door when asked at a closed one, NaN otherwise."""
-        cue = np.full(2, np.nan)
-        if self._gait:
-            cue[0] = float(self._gait == 2)
-        if self._asked_at == self.t:
-            cue[1] = float(self._opened)
-        return cue
+        ``(fast, open)`` (see the module docstring): the gait when the person walked, the
+        reaching for the door when asked at a closed one, NaN otherwise. A tuple: cheaper to
+        build at every evidence step than an array, and read the same by the sources."""
+        return (_GAIT_CUE[self._gait],
+                (1.0 if self._opened else 0.0) if self._asked_at == self.t else _NAN)
 
     def valid_actions(self, state_index: int):
         return self._valid[state_index] if self.has_action_validity else None

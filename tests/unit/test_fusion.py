@@ -107,7 +107,7 @@ def test_extras_are_asked_for_only_when_a_source_reads_them():
         if reads:  # one cue per evidence pair, each the task's cue vector
             assert Spy.calls == session.n_evidence
             extras = [e for b in src.batches for e in b.extras]
-            assert all(isinstance(e, np.ndarray) and e.shape == (2,) for e in extras)
+            assert all(len(e) == 2 for e in extras)  # one cue per capability
         else:
             assert Spy.calls == 0
             assert all(e is None for b in src.batches for e in b.extras)
