@@ -38,8 +38,9 @@ Decisions where the paper is silent, all ours:
 * **Batch, not per step.** The source scores the same batches of ``l`` non-exploratory pairs
   as the policy evidence (Alg. 1), so both move the posterior at the same steps and a
   contribution record can set them side by side. Exploratory steps are not seen (the
-  session drops them before any source looks); a robot that wants every frame calls
-  :meth:`~capframe.session.Session.add_evidence` with :meth:`VisionEvidence.score_extras`.
+  session drops them before any source looks); a robot that wants every frame scores it
+  itself: ``session.add_evidence(src.log_likelihood_of_scores(src.score_extras([frame])),
+  "vision")``, which moves the posterior exactly as the same frames in a batch would.
 * **Capabilities independent given the combination**: one score per capability, each
   depending on its own bit only, so ``L`` is a sum over capabilities.
 * **Unseen is not evidence**: NaN scores (nothing seen) add nothing, to every combination.

@@ -411,3 +411,26 @@ def test_vision_passes_the_evidence_kit():
     report = check_evidence_source(reg.get("evidence", "vision"), reg.get("task", "navigation"),
                                    pretrain(cfg, workers=1))
     assert len(report) == 3
+
+
+def test_frame_by_frame_add_evidence_equals_the_batch():
+    """The per-step path the module docstring gives a robot moves the posterior exactly as
+    the same frames scored in one batch (Bayes does not care how evidence is grouped)."""
+    rng = np.random.default_rng(4)
+    frames = _frames([(1, 0)] * 10, rng, contrast=0.3, noise=1.0)
+    p = VisionParams(mean_present=0.3, mean_absent=0.0, sd_present=0.25, sd_absent=0.25)
+
+    def fresh():
+        src = VisionEvidence(p, detector=quadrant_detector)
+        model = JointCapabilityModel(SPACE, SPACE.independent_log_prior(0.8))
+        return src, Session(SPACE, SPACE.requirement_matrix([()]), model, [src],
+                            batch_length=10)
+
+    _, batched = fresh()
+    for f in frames:
+        batched.observe(0, 0, False, extra=f)
+    src, stepwise = fresh()
+    for f in frames:
+        stepwise.add_evidence(src.log_likelihood_of_scores(src.score_extras([f])), "vision")
+    assert batched.n_updates == 1 and stepwise.n_updates == 10
+    np.testing.assert_allclose(stepwise.probabilities, batched.probabilities, rtol=1e-9)
