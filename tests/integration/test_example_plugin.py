@@ -91,3 +91,41 @@ def test_an_experiment_runs_with_the_example_by_name(fresh_env):
     summary = json.loads((out / "summary.json").read_text())
     est = summary["agents"]["rlc"]["estimates"]["final_correct_by_capability"]
     assert est == {"grip=0": 1.0, "grip=1": 1.0}
+
+
+def test_the_guide_alone_makes_an_installable_plugin(fresh_env):
+    """A newcomer's path: the files the guide names (its code blocks headed by a file name,
+    and the empty ``__init__.py`` of its layout), installed, listed and run by name."""
+    import re
+
+    root, python = fresh_env
+    guide = (REPO / "docs" / "plugins.md").read_text()
+    pkg = root / "my-plugin"
+    (pkg / "src" / "my_tasks").mkdir(parents=True)
+    (pkg / "src" / "my_tasks" / "__init__.py").write_text("")
+    written = []
+    for body in re.findall(r"```[a-z]+\n(.*?)```", guide, re.DOTALL):
+        head = body.splitlines()[0]
+        if head.startswith("# my_tasks/"):
+            path = pkg / "src" / head[2:].strip()
+        elif head.startswith("# my-plugin/"):
+            path = pkg / head[len("# my-plugin/"):].strip()
+        else:
+            continue
+        path.write_text(body)
+        written.append(path.name)
+    assert sorted(written) == ["doorbell.py", "head_turn.py", "pyproject.toml"]
+    _run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps",
+          "--no-build-isolation", "--no-index", str(pkg)])
+    listing = _run([str(python), "-m", "capframe.cli", "plugins"]).stdout
+    assert listing.count("from my-plugin 0.1.0") == 2  # doorbell and head-turn
+    config = root / "my.toml"
+    config.write_text('seed = 2\n[experiment]\ntrials = 2\nepisodes = 20\nagents = ["rlc"]\n'
+                      'init = "all-capable"\n[task]\nname = "doorbell"\nmax_steps = 30\n'
+                      '[pretrain]\nepisodes = 200\n[[evidence]]\nname = "policy"\n'
+                      '[[evidence]]\nname = "head-turn"\nreliability = 0.8\n')
+    out = root / "my-run"
+    _run([str(python), "-m", "capframe.cli", "run", str(config), "--out", str(out),
+          "--workers", "1", "--no-plots"], cwd=root)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["agents"]["rlc"]["runs"] == 2 * 2  # trials x persons
