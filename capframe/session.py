@@ -71,8 +71,10 @@ class Session:
         self.n_updates = 0
         self.contributions: list[dict[str, Any]] = []
         """With ``record_contributions``: per update and source, ``step``, ``source``, its
-        weighted vector ``L``, the marginals ``before`` the update, ``alone`` (what the
-        marginals would be after this source's term alone) and ``after`` (all sources)."""
+        weighted vector ``L``, the marginals ``before`` the update, ``alone`` (Bayes on the
+        belief before the update with this source's term only; a capability model that does
+        more than Bayes, e.g. forgetting, is not replayed) and ``after`` (the model's update
+        with all sources)."""
         self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
         self._refresh_mask()
 
