@@ -117,7 +117,7 @@ class VisionParams:
     specificity: float | tuple[float, ...] = attrs.field(default=0.9, converter=_floats,
                                                          validator=_probability)
     """binary: P(does not fire | capability absent)."""
-    threshold: float = attrs.field(default=0.5, validator=lambda i, a, v: _finite(i, a, (v,)))
+    threshold: float = attrs.field(default=0.5, validator=lambda i, a, v: _finite(i, a, [v]))
     """binary: a score ``>= threshold`` counts as firing."""
     lapse: float = attrs.field(default=0.05, validator=_lapse)
     """Mixture weight of the other class in each class likelihood (bounds one frame's
@@ -201,6 +201,11 @@ class SimulatedDetector:
 
     def batch(self, cues: np.ndarray) -> np.ndarray:
         cues = np.asarray(cues, dtype=np.float64)
+        if cues.ndim != 2 or cues.shape[1] != self.model.k:
+            raise ConfigError(f"the simulated detector reads the task's cue vectors, one value "
+                              f"per capability ({self.model.k}); got cues of shape "
+                              f"{cues.shape[1:]} (a task that shows frames needs a detector "
+                              "callable: VisionEvidence(params, detector=...))")
         seen = ~np.isnan(cues)
         if not seen.any():
             return cues

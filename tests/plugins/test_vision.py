@@ -142,6 +142,15 @@ def test_a_task_without_cues_is_refused_by_name():
         _source(task=Blind())
 
 
+def test_cues_of_the_wrong_length_are_refused_with_the_fix():
+    src = _source()
+    with pytest.raises(ConfigError, match=r"one value per capability \(2\); got cues of "
+                                          r"shape \(3,\).*detector callable"):
+        src.log_likelihood(_batch([(1.0, 0.0, 1.0)]))
+    with pytest.raises(ConfigError, match="detector callable"):
+        src.log_likelihood(_batch([np.zeros((6, 6))]))
+
+
 def test_a_detector_with_the_wrong_output_shape_is_refused():
     src = _source(detector=lambda frame: np.zeros(3))
     with pytest.raises(ConfigError, match=r"shape \(1, 3\).*expected \(1, 2\)"):
