@@ -116,3 +116,24 @@ def test_small_vision_experiment(tmp_path):
     assert shifts["fast=1"] > 0 and shifts["fast=0"] > 0
     assert all(Path(p).stat().st_size > 0 for p in res["figures"])
 
+
+
+def test_contributions_follow_record_every(tmp_path):
+    import copy
+
+    data = copy.deepcopy(TINY)
+    data["experiment"].update(trials=1, agents=["rlc"], record_every=3)
+    out = tmp_path / "out"
+    run_experiment(config_from_mapping(data), out, workers=1, plots=False, log=lambda m: None)
+    body = _read(out / "contributions.csv")[1:]
+    est = _read(out / "estimates.csv")[1:]
+    # the same updates as estimates.csv, which also has the prior (step 0) and each run's
+    # final estimate when the last update was not a recorded one
+    runs = {}
+    for r in est:
+        runs.setdefault(r[2], set()).add(int(r[3]))
+    for combo, steps in runs.items():
+        got = {int(r[3]) for r in body if r[2] == combo}
+        assert got and got <= steps
+        assert steps - got <= {0, max(steps)}
+        assert all(s % (3 * 10) == 0 for s in got)  # every 3rd batch of l = 10
