@@ -17,20 +17,16 @@ import capframe
 from capframe.errors import ConfigError
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
-
-
-def _open_probability(instance, attribute, value):
-    if not 0.0 < value < 1.0:
-        raise ValueError(f"{attribute.name} must lie in (0, 1), got {value!r}")
+from capframe.validators import open_unit_interval
 
 
 @attrs.frozen
 class GripCameraParams:
     """The hand detector and its declared reliability."""
 
-    sensitivity: float = attrs.field(default=0.8, validator=_open_probability)
+    sensitivity: float = attrs.field(default=0.8, validator=open_unit_interval)
     """P(the detector fires | the person can grip)."""
-    specificity: float = attrs.field(default=0.8, validator=_open_probability)
+    specificity: float = attrs.field(default=0.8, validator=open_unit_interval)
     """P(the detector stays quiet | the person cannot grip)."""
     threshold: float = 0.5
     """Fires when centre minus border brightness exceeds this."""

@@ -22,32 +22,23 @@ import numpy as np
 import capframe
 from capframe.interfaces import Task
 from capframe.registry import ComponentSpec
+from capframe.validators import at_least_one, positive, unit_interval
 
 CUPS = 5
 SIZE = 6
-
-
-def _probability(instance, attribute, value):
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{attribute.name} must lie in [0, 1], got {value!r}")
-
-
-def _positive(instance, attribute, value):
-    if not value > 0:
-        raise ValueError(f"{attribute.name} must be positive, got {value!r}")
 
 
 @attrs.frozen
 class HandoverParams:
     """Parameters of the hand-over task."""
 
-    grip_p: float = attrs.field(default=0.9, validator=_probability)
+    grip_p: float = attrs.field(default=0.9, validator=unit_interval)
     """Probability that a person who can grip takes the cup."""
-    max_steps: int = attrs.field(default=20, validator=_positive)
+    max_steps: int = attrs.field(default=20, validator=at_least_one)
     """Time limit per episode."""
-    contrast: float = attrs.field(default=1.0, validator=_positive)
+    contrast: float = attrs.field(default=1.0, validator=positive)
     """How much brighter a fist's centre is in the camera frame."""
-    pixel_noise: float = attrs.field(default=0.5, validator=_positive)
+    pixel_noise: float = attrs.field(default=0.5, validator=positive)
     """Standard deviation of the camera's pixel noise."""
 
 
