@@ -277,7 +277,7 @@ def test_cli_check_task_navigation():
     result = CliRunner().invoke(main, ["check", "task", "navigation"])
     assert result.exit_code == 0, result.output
     ok = [line for line in result.stdout.splitlines() if line.startswith("ok  ")]
-    assert len(ok) == 8
+    assert len(ok) == 9  # eight checks and the cue checks (navigation has cues)
 
 
 def test_cli_check_unknown_task_exits_2():

@@ -135,4 +135,4 @@ def test_navigation_can_declare_open_door_valid_only_next_to_a_closed_door():
         get_registry().get("task", "navigation"),
         factory=lambda params, capabilities=None: NavigationTask(
             capabilities, NavigationParams(door_action_only_at_doors=True)))
-    assert len(check_task(spec)) == 8  # the kit passes with validity on
+    assert len(check_task(spec)) == 9  # the kit (with its cue checks) passes with validity on
