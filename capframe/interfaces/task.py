@@ -152,6 +152,23 @@ class Task(gym.Env, abc.ABC):
         ]
 
 
+def params_with_overrides(params_cls: type, params: Any, overrides: dict, where: str) -> Any:
+    """``params`` (or the defaults of ``params_cls``) with the keyword ``overrides`` a
+    gymnasium user passed to ``gym.make(id, key=value)``, validated like a config table:
+    unknown keys and wrong types raise :class:`ConfigError` listing every problem."""
+    import attrs
+
+    from capframe.registry import attrs_problems, parse_attrs
+
+    if not overrides:
+        return params if params is not None else params_cls()
+    problems = attrs_problems(params_cls, overrides, where)
+    if problems:
+        raise ConfigError(problems)
+    base = attrs.asdict(params if params is not None else params_cls(), recurse=False)
+    return parse_attrs(params_cls, {**base, **overrides}, where)
+
+
 def check_combination_spec(task: Task, spec: Any) -> int:
     """Validate a combination spec against a task, with a message listing valid names."""
     try:

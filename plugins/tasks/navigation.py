@@ -57,6 +57,7 @@ import numpy as np
 
 import capframe
 from capframe.interfaces import Task
+from capframe.interfaces.task import params_with_overrides
 from capframe.registry import ComponentSpec
 from capframe.validators import non_negative, positive, unit_interval
 
@@ -126,15 +127,7 @@ class NavigationTask(Task):
 
     def __init__(self, capabilities=None, params: NavigationParams | None = None,
                  render_mode: str | None = None, **kwargs):
-        if kwargs:
-            from capframe.registry import attrs_problems, parse_attrs
-
-            base = attrs.asdict(params or NavigationParams())
-            problems = attrs_problems(NavigationParams, kwargs, "NavigationTask")
-            if problems:
-                raise capframe.ConfigError(problems)
-            params = parse_attrs(NavigationParams, {**base, **kwargs}, "NavigationTask")
-        self.params = params or NavigationParams()
+        self.params = params_with_overrides(NavigationParams, params, kwargs, "NavigationTask")
         super().__init__(capabilities)
         self.render_mode = render_mode
         self.observation_space = gym.spaces.Box(
