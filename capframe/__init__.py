@@ -60,6 +60,12 @@ def _register_gymnasium_ids() -> None:
             entry_point="capframe_plugins.tasks.navigation:NavigationTask",
             max_episode_steps=None,
         )
+    if "capframe/ScavengerHunt-v0" not in gymnasium.registry:
+        gymnasium.register(
+            id="capframe/ScavengerHunt-v0",
+            entry_point="capframe_plugins.tasks.scavenger_hunt:ScavengerHuntTask",
+            max_episode_steps=None,
+        )
 
 
 _register_gymnasium_ids()
