@@ -112,5 +112,100 @@ def summarise(out: Path, cfg, space, returns: Returns | None = None,
             "final_correct_by_capability": {k: float(np.mean(v)) for k, v in sorted(per_cap.items())},
             "runs_all_right_at_end": 1.0 - never / max(1, len(runs)),
             "median_steps_until_right_for_good": float(np.median(steps_to_right)) if steps_to_right else None,
+            "by_combination": convergence({agent: runs}, space, d,
+                                          cfg.experiment.episodes)[agent],
         }
     return summary
+
+
+def run_convergence(seq: list[tuple[int, tuple[float, ...]]], true: int, threshold: float
+                    ) -> dict[str, Any]:
+    """When one run's thresholded estimate is right: ``seq`` is ``[(evidence step,
+    marginals)]`` from the prior on, ``true`` the person's combination. Capability ``j`` is
+    estimated present iff its marginal is ``>= threshold``; the estimate is right when every
+    capability is. Returns ``right_at_end``; ``first_right`` (first step it is right, or
+    None); ``right_for_good`` (the step from which it stays right to the end, None when it
+    is wrong at the end); ``fraction_right`` (of the recorded updates); and per capability
+    ``capability_right_for_good`` (step or None)."""
+    steps = np.array([s for s, _ in seq])
+    marg = np.array([m for _, m in seq], dtype=np.float64)
+    present = np.array([bool(true >> j & 1) for j in range(marg.shape[1])])
+    right_each = (marg >= threshold) == present[None, :]
+    right = right_each.all(axis=1)
+
+    def for_good(ok: np.ndarray) -> int | None:
+        if not ok[-1]:
+            return None
+        wrong = np.flatnonzero(~ok)
+        return int(steps[wrong[-1] + 1]) if len(wrong) else int(steps[0])
+
+    first = np.flatnonzero(right)
+    return {
+        "right_at_end": bool(right[-1]),
+        "first_right": int(steps[first[0]]) if len(first) else None,
+        "right_for_good": for_good(right),
+        "fraction_right": float(right.mean()),
+        "capability_right_for_good": [for_good(right_each[:, j])
+                                      for j in range(right_each.shape[1])],
+        "final_step": int(steps[-1]),
+    }
+
+
+def convergence(estimates: Estimates, space, threshold: float,
+                episodes: int | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """How often and how fast the thresholded estimate becomes right and stays right, per
+    agent and person combination (over trials): ``runs``; ``right_at_end`` (fraction of
+    runs); ``median_steps`` / ``mean_steps`` until right for good (evidence pairs, over the
+    runs right at the end); ``median_first_right`` (first time right, over runs ever right);
+    ``fraction_right`` (mean share of updates on the right side); per capability the fraction
+    right at the end. With ``episodes`` (per trial), ``median_episodes`` converts the steps
+    at each run's own mean rate of evidence pairs per episode (``final_step / episodes``:
+    approximate, the rate is not constant within a run)."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for agent, runs in estimates.items():
+        table = {}
+        for combo in sorted({c for _, c in runs}, key=space.combination_index):
+            true = space.combination_index(combo)
+            rows = [run_convergence(seq, true, threshold)
+                    for (_, c), seq in sorted(runs.items()) if c == combo]
+            good = [r["right_for_good"] for r in rows if r["right_for_good"] is not None]
+            first = [r["first_right"] for r in rows if r["first_right"] is not None]
+            entry: dict[str, Any] = {
+                "runs": len(rows),
+                "right_at_end": float(np.mean([r["right_at_end"] for r in rows])),
+                "median_steps": float(np.median(good)) if good else None,
+                "mean_steps": float(np.mean(good)) if good else None,
+                "median_first_right": float(np.median(first)) if first else None,
+                "fraction_right": float(np.mean([r["fraction_right"] for r in rows])),
+                "capability_right_at_end": {
+                    name: float(np.mean([r["capability_right_for_good"][j] is not None
+                                         for r in rows]))
+                    for j, name in enumerate(space.names)},
+            }
+            if episodes:
+                eps = [r["right_for_good"] * episodes / r["final_step"] for r in rows
+                       if r["right_for_good"] is not None and r["final_step"] > 0]
+                entry["median_episodes"] = float(np.median(eps)) if eps else None
+            table[combo] = entry
+        out[agent] = table
+    return out
+
+
+def convergence_markdown(table: dict[str, dict[str, Any]], space) -> str:
+    """One agent's :func:`convergence` table as markdown (rows: combinations)."""
+    head = ("| person | right at end | median pairs (episodes) until right for good | "
+            "first right (median pairs) | share of updates right | "
+            + " | ".join(f"{n} right" for n in space.names) + " |")
+    lines = [head, "|" + "---|" * (5 + space.k)]
+
+    def num(x, fmt="{:.0f}"):
+        return "never" if x is None else fmt.format(x)
+
+    for combo, e in table.items():
+        steps = num(e["median_steps"])
+        if e.get("median_episodes") is not None:
+            steps += f" ({e['median_episodes']:.1f})"
+        caps = " | ".join(f"{e['capability_right_at_end'][n]:.2f}" for n in space.names)
+        lines.append(f"| {combo} | {e['right_at_end']:.2f} | {steps} | "
+                     f"{num(e['median_first_right'])} | {e['fraction_right']:.2f} | {caps} |")
+    return "\n".join(lines)
