@@ -79,11 +79,16 @@ A person with ``fast`` makes ``drive_fast`` worth one more than ``drive_slow``; 
 ``drive_fast`` costs 18 more.
 
 State index (tabular learners): ``place`` (11) x ``target`` (4 targets + "settled", 5) x
-``answer`` (none/yes/no, 3) x distance bucket (0 m, up to ``d_max``, beyond; 3) x found
-bits (16) = 7,920 indices, of which 4,096 are reachable (room states 6 x 13 x 3 x 16 minus
-the distance buckets a walk cannot produce; corridors 5 x 3 x 16); pre-training 17
-policies takes a few minutes on two cores. The distance is reported exactly (the paper's
-Bluetooth estimate has no stated noise).
+``answer`` (none/yes/no, 3) x distance bucket (0 m, up to ``d_max``, beyond; 3) = 495
+indices. The found bits are in the observation (the paper's state) but by default not in
+the index (``found_in_state``): they never change which check is best (asking a person who
+perceives the target wins whether or not it can be here, informing wins otherwise), only
+the values, and multiplying the states by 16 left the online learner, which must find out
+per state that asking this person pays (or does not), adapting 16 times more slowly: within
+100 episodes the estimate then only mirrored the initial policy (docs/readme/hunt.md has
+the measurements). ``found_in_state = true`` gives the 7,920-index encoding. Pre-training
+the 17 policies takes a few minutes on two cores either way. The distance is reported
+exactly (the paper's Bluetooth estimate has no stated noise).
 
 Observation (float32): ``[place, navigation goal (next room, 6 after the last), target
 (4 = settled), answer (0 none, 1 yes, 2 no), distance in m, found_red_ball, found_chickpeas,
@@ -152,6 +157,11 @@ class ScavengerHuntParams:
     """P(breadsticks in room r)."""
     speaker_rooms: tuple[float, ...] = _dist_field((0.0, 0.0, 0.2, 0.2, 0.3, 0.3))
     """P(speaker in room r)."""
+    found_in_state: bool = False
+    """Whether the found bits are part of the discrete state index (7,920 states instead of
+    495). They are in the observation either way (the paper's state); they change values,
+    not the best check, and in the index they make online learning 16 times slower per
+    state (measured in docs/readme/hunt.md)."""
     reward_drive_fast: float = -1.0
     """``drive_fast`` with ``d <= d_max`` after it."""
     reward_drive_slow: float = -2.0
@@ -180,9 +190,10 @@ class ScavengerHuntParams:
                 self.speaker_rooms)
 
 
-def _decode(state: int) -> tuple[int, int, int, int, int]:
-    """``(place, target, answer, distance bucket, found bits)`` of a state index."""
-    state, found = divmod(state, 16)
+def _decode(state: int, n_found: int = 16) -> tuple[int, int, int, int, int]:
+    """``(place, target, answer, distance bucket, found bits)`` of a state index (found bits
+    0 when they are not in the state, ``n_found = 1``)."""
+    state, found = divmod(state, n_found)
     state, dist = divmod(state, N_DIST)
     state, answer = divmod(state, 3)
     place, target = divmod(state, SETTLED + 1)
@@ -196,7 +207,7 @@ class ScavengerHuntTask(Task):
     capability_names = ("fast", "color", "sight", "sound")
     action_names = ("drive_slow", "drive_fast", "ask", "inform", "accept", "reject")
     action_requirements = ((), ("fast",), (), (), (), ())
-    n_discrete_states = N_PLACES * (SETTLED + 1) * 3 * N_DIST * 16
+    n_discrete_states = N_PLACES * (SETTLED + 1) * 3 * N_DIST  # x 16 with found_in_state
     has_action_validity = True
 
     def __init__(self, capabilities=None, params: ScavengerHuntParams | None = None,
@@ -206,6 +217,8 @@ class ScavengerHuntTask(Task):
         super().__init__(capabilities)
         self.render_mode = render_mode
         p = self.params
+        self._n_found = 16 if p.found_in_state else 1
+        self.n_discrete_states = N_PLACES * (SETTLED + 1) * 3 * N_DIST * self._n_found
         self.observation_space = gym.spaces.Box(
             low=np.zeros(9, dtype=np.float32),
             high=np.array([N_PLACES - 1, N_ROOMS, SETTLED, 2, p.max_steps * p.lag_m,
@@ -219,7 +232,7 @@ class ScavengerHuntTask(Task):
         drive, check, judge = (DRIVE_SLOW, DRIVE_FAST), (ASK, INFORM), (ACCEPT, REJECT)
         self._valid = []
         for s in range(self.n_discrete_states):
-            place, target, answer, _, _ = _decode(s)
+            place, target, answer, _, _ = self.decode(s)
             if place % 2 or target == SETTLED:
                 self._valid.append(drive)
             else:
@@ -269,7 +282,7 @@ class ScavengerHuntTask(Task):
         d = self.distance
         bucket = 0 if d <= 0.0 else (1 if d <= self.params.d_max else 2)
         return (((self.place * (SETTLED + 1) + self.target) * 3 + self.answer) * N_DIST
-                + bucket) * 16 + self.found
+                + bucket) * self._n_found + (self.found if self._n_found > 1 else 0)
 
     def reset_index(self, *, seed: int | None = None) -> int:
         rng = self._begin_episode(seed)
@@ -339,6 +352,11 @@ class ScavengerHuntTask(Task):
         self.answer = NO_ANSWER
         return reward, self.target == SETTLED and self.place == N_PLACES - 1
 
+    def decode(self, state_index: int) -> tuple[int, int, int, int, int]:
+        """``(place, target, answer, distance bucket, found bits)`` of a state index (found
+        bits 0 unless ``found_in_state``)."""
+        return _decode(state_index, self._n_found)
+
     def valid_actions(self, state_index: int):
         return self._valid[state_index]
 
@@ -354,7 +372,7 @@ class ScavengerHuntTask(Task):
         bucket = 0 if dist <= 0.0 else (1 if dist <= self.params.d_max else 2)
         bits = sum(int(b > 0.5) << j for j, b in enumerate(found))
         return (((int(place) * (SETTLED + 1) + int(target)) * 3 + int(answer)) * N_DIST
-                + bucket) * 16 + bits
+                + bucket) * self._n_found + (bits if self._n_found > 1 else 0)
 
     def render(self):
         room = f"room {self.place // 2}" if not self.place % 2 else \

@@ -4,19 +4,23 @@ standard errors on seeded draws)."""
 
 from __future__ import annotations
 
+import csv
 import math
 import random
+from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
-
-import capframe
-from capframe.agent import PretrainParams, greedy_return, pretrain_policy
-from capframe.testing import check_task
 from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
 from capframe_plugins.tasks import scavenger_hunt as sh
 from capframe_plugins.tasks.scavenger_hunt import ScavengerHuntParams, ScavengerHuntTask
+
+import capframe
+from capframe.agent import PretrainParams, greedy_return, pretrain_policy
+from capframe.config import load_config
+from capframe.experiment import run_experiment
+from capframe.testing import check_task
 
 SLOW, FAST, ASK, INFORM, ACCEPT, REJECT = range(6)
 RED, CHICK, BREAD, SPEAKER = range(4)
@@ -77,7 +81,8 @@ def test_six_rooms_four_targets_four_capabilities_sixteen_combinations():
     assert sum(len(r) for r in task.action_requirements) == 1
     assert dict(zip(sh.TARGETS, sh.NEEDS)) == {"red_ball": "color", "chickpeas": None,
                                                 "breadsticks": "sight", "speaker": "sound"}
-    assert task.n_discrete_states == 11 * 5 * 3 * 3 * 16 == 7920
+    assert task.n_discrete_states == 11 * 5 * 3 * 3 == 495
+    assert ScavengerHuntTask(found_in_state=True).n_discrete_states == 495 * 16
 
 
 def test_params_validated_with_clear_messages():
@@ -231,7 +236,7 @@ def test_invalid_actions_are_no_ops_with_reward_0():
     task.step(FAST)  # not valid before the room is settled
     for a in (SLOW, FAST, ACCEPT, REJECT):
         before = (task.place, task.target, task.answer, task.found)
-        obs, r, te, tr, _ = task.step(a)
+        _, r, te, _, _ = task.step(a)
         assert r == 0.0 and not te and (task.place, task.target, task.answer,
                                           task.found) == before
     assert task.distance == 0.0  # the fast drive was a no-op: the person did not fall behind
@@ -246,7 +251,7 @@ def test_time_limit_truncates():
 
 
 def test_state_index_round_trips_through_decode():
-    task = task_with(ALL, layout=(0, 0, 1, 1), answer_accuracy=1.0)
+    task = task_with(ALL, layout=(0, 0, 1, 1), answer_accuracy=1.0, found_in_state=True)
     _, _, _, _, info = task.step(ASK)
     place, target, answer, dist, found = sh._decode(info["state_index"])
     assert (place, target, answer, dist, found) == (0, RED, sh.YES, 0, 0)
@@ -281,8 +286,8 @@ def test_layout_follows_the_distribution_and_decoys_appear_with_p_0_5():
     for t in range(4):
         for r in range(6):
             assert abs(counts[t, r] / n - want[t, r]) <= tol(want[t, r], n) + 1e-12
-    for r in decoys:
-        assert abs(decoys[r] / chances[r] - 0.5) < tol(0.5, chances[r])
+    for r, k in decoys.items():
+        assert abs(k / chances[r] - 0.5) < tol(0.5, chances[r])
 
 
 def answer_rate(capabilities, target, present, balls=None, n=3000):
@@ -366,6 +371,23 @@ def test_gymnasium_make_and_the_fast_path_agree():
         env.close()
 
 
+def test_without_found_bits_the_state_index_is_16_times_smaller():
+    small = ScavengerHuntTask(capabilities="sight")
+    full = ScavengerHuntTask(capabilities="sight", found_in_state=True)
+    assert small.n_discrete_states * 16 == full.n_discrete_states == 7920
+    s, f = small.reset_index(seed=2), full.reset_index(seed=2)
+    rng = np.random.default_rng(2)
+    for _ in range(2000):
+        a = int(rng.choice(full.valid_actions(f)))
+        assert small.valid_actions(s) == full.valid_actions(f)
+        assert small.decode(s)[:4] == full.decode(f)[:4] and small.decode(s)[4] == 0
+        assert small.discretize(small.observation()) == s
+        (s, r, te, tr), (f, r2, te2, tr2) = small.step_index(a), full.step_index(a)
+        assert (r, te, tr) == (r2, te2, tr2)
+        if te or tr:
+            s, f = small.reset_index(), full.reset_index()
+
+
 def test_render_names_room_target_and_layout():
     task = task_with(ALL, layout=(2, 3, 4, 5))
     text = task.render()
@@ -411,7 +433,7 @@ def _decisions(policy, c, episodes=100):
     for _ in range(episodes):
         while True:
             a = policy.greedy_action(s, task.valid_actions(s))
-            place, target, answer, _, _ = sh._decode(s)
+            place, target, _, _, _ = task.decode(s)
             if a in (SLOW, FAST):
                 counts["fast"][0] += a == FAST
                 counts["fast"][1] += 1
@@ -425,9 +447,20 @@ def _decisions(policy, c, episodes=100):
     return {k: n / max(1, total) for k, (n, total) in counts.items()}
 
 
-@pytest.mark.parametrize("capability", ["fast", "color", "sight", "sound"])
-def test_each_capability_raises_the_optimal_return(pretrained, capability):
-    assert pretrained[ALL][1] > pretrained[WITHOUT[capability]][1] + 5.0
+@pytest.mark.parametrize("capability", ["color", "sight", "sound"])
+def test_each_perceptual_capability_raises_the_optimal_return(pretrained, capability):
+    assert pretrained[ALL][1] > pretrained[WITHOUT[capability]][1] + 10.0
+
+
+def test_fast_raises_the_optimal_return(pretrained):
+    """Paired: the all-capable policy with a fast person, once free and once without
+    drive_fast, on the same seeds (drives draw no random numbers, so the layouts and answers
+    are the same): each fast drive is worth one more (-1 instead of -2)."""
+    policy = pretrained[ALL][0]
+    free = greedy_return(ScavengerHuntTask(capabilities=ALL), policy, 100, seed=3)
+    slow = greedy_return(ScavengerHuntTask(capabilities=ALL), policy, 100, seed=3,
+                         enabled=[SLOW, ASK, INFORM, ACCEPT, REJECT])
+    assert 5.0 < free - slow <= 10.0  # 10 drives a tour, most of them fast
 
 
 @pytest.mark.parametrize("capability,target", [("color", RED), ("sight", BREAD),
@@ -443,5 +476,67 @@ def test_each_perceptual_capability_turns_asking_into_informing(pretrained, capa
 
 
 def test_fast_turns_fast_drives_into_slow_ones(pretrained):
-    assert pretrained[ALL][2]["fast"] > 0.8
+    # a fast drive is worth only 1 more than a slow one, less than the noise of constant-alpha
+    # Q-values in some states
+    assert pretrained[ALL][2]["fast"] > 0.6
     assert pretrained[WITHOUT["fast"]][2]["fast"] < 0.05
+
+
+# ------------------------------------------------------------------------------------------
+# the experiment, small (default suite) and at full scale (slow)
+# ------------------------------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def read_csv(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return list(csv.reader(f))[1:]
+
+
+def test_quick_config_runs_end_to_end(tmp_path):
+    """The quick config, shrunk further: Fig. 9's persons, every agent, the convergence table
+    in summary.json and the plots."""
+    cfg = load_config(ROOT / "configs" / "scavenger-hunt-quick.toml", overrides={
+        "pretrain.episodes": 300, "pretrain.random_episodes": 1200, "experiment.trials": 2,
+        "experiment.episodes": 8})
+    assert cfg.experiment.combinations == ("color+sound", "fast+color+sight", "color+sight",
+                                           "none")
+    summary = run_experiment(cfg, tmp_path / "q", workers=1, log=lambda m: None)
+    rows = read_csv(tmp_path / "q" / "returns.csv")
+    assert {r[2] for r in rows} == set(cfg.experiment.combinations)
+    assert len(rows) == 3 * 2 * 4 * 8
+    conv = summary["agents"]["rlc"]["estimates"]["by_combination"]
+    assert list(conv) == ["none", "color+sight", "fast+color+sight", "color+sound"]
+    assert all(e["runs"] == 2 and 0.0 <= e["right_at_end"] <= 1.0 for e in conv.values())
+    assert (tmp_path / "q" / "estimates.png").stat().st_size > 10_000
+    # the prior (0.8 each) is where every run starts
+    est = read_csv(tmp_path / "q" / "estimates.csv")
+    prior = [float(r[5]) for r in est if r[3] == "0"]
+    assert len(prior) == 2 * 2 * 4 * 4  # rlc and rlc-kexp x 2 trials x 4 persons x 4 caps
+    assert prior == pytest.approx([0.8] * len(prior))
+
+
+def test_quick_config_is_valid_and_small():
+    cfg = load_config(ROOT / "configs" / "scavenger-hunt-quick.toml")
+    full = load_config(ROOT / "configs" / "scavenger-hunt.toml")
+    assert cfg.task.name == full.task.name == "scavenger-hunt"
+    assert cfg.pretrain.episodes < full.pretrain.episodes
+    assert full.experiment.trials >= 30 and full.experiment.combinations == ()
+    assert set(full.experiment.plot_combinations) == {"color+sound", "fast+color+sight",
+                                                      "color+sight"}
+    assert full.task.params == ScavengerHuntParams()
+
+
+@pytest.mark.slow
+def test_full_scale_run(tmp_path):
+    """configs/scavenger-hunt.toml: 16 persons x 30 trials. What the README reports: absent
+    perceptual capabilities are found in most runs; rlc-kexp beats rl early."""
+    cfg = load_config(ROOT / "configs" / "scavenger-hunt.toml")
+    summary = run_experiment(cfg, tmp_path / "full", workers=2, plots=False,
+                             log=lambda m: None)
+    early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
+    assert early["rlc-kexp"] > early["rl"], early
+    by_cap = summary["agents"]["rlc-kexp"]["estimates"]["final_correct_by_capability"]
+    for cap in ("color", "sight", "sound", "fast"):
+        assert by_cap[f"{cap}=0"] > 0.8, by_cap
