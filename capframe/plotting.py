@@ -1,5 +1,6 @@
-"""PNG plots of an experiment (matplotlib, Agg backend): returns (paper Fig. 2) and the
-capability marginals over evidence steps (paper Fig. 5)."""
+"""PNG plots of an experiment (matplotlib, Agg backend): returns (paper Fig. 2), the
+capability marginals over evidence steps (paper Fig. 5) and, per person combination, how
+often and how fast the estimate becomes right (``convergence.png``)."""
 
 from __future__ import annotations
 
@@ -99,4 +100,59 @@ def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
     p = plot_estimates(out, space, combos, cfg.agent.threshold, data=estimates)
     if p:
         paths.append(p)
+        from capframe.results import convergence
+
+        est = read_estimates(out, space.names) if estimates is None else estimates
+        p = plot_convergence(out, space, convergence(est, space, cfg.agent.threshold))
+        if p:
+            paths.append(p)
     return paths
+
+
+def plot_convergence(out: Path, space, tables: dict) -> Path | None:
+    """Per person combination (rows): the share of runs whose estimate of each capability is
+    right at the end (heat map, one panel per agent) and the median evidence pairs until the
+    whole estimate is right for good (bars); ``tables`` is
+    :func:`capframe.results.convergence`'s result."""
+    plt = _plt()
+    agents = [a for a in AGENTS if a in tables]
+    if not agents:
+        return None
+    combos = list(tables[agents[0]])
+    fig, axes = plt.subplots(1, len(agents) + 1, figsize=(3.2 * len(agents) + 5,
+                             0.32 * len(combos) + 1.8), squeeze=False)
+    for ax, agent in zip(axes[0], agents):
+        table = tables[agent]
+        grid = np.array([[table[c]["capability_right_at_end"][n] for n in space.names]
+                         for c in combos])
+        ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
+        for i in range(grid.shape[0]):
+            for j in range(grid.shape[1]):
+                ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=7)
+        ax.set_xticks(range(space.k), space.names)
+        ax.set_yticks(range(len(combos)), combos, fontsize=8)
+        ax.set_title(f"{agent}: share right at the end", fontsize=9)
+    ax = axes[0][-1]
+    width = 0.8 / len(agents)
+    for k, agent in enumerate(agents):
+        table = tables[agent]
+        med = [table[c]["median_steps"] for c in combos]
+        y = np.arange(len(combos)) + (k - (len(agents) - 1) / 2) * width
+        ax.barh(y, [m if m is not None else 0 for m in med], height=width,
+                color=COLORS[agent], label=agent)
+        for yy, m, c in zip(y, med, combos):
+            share = table[c]["right_at_end"]
+            label = " never" if m is None else f" {share:.2f} right"
+            ax.text(m or 0, yy, label, va="center", fontsize=6, color=COLORS[agent])
+    ax.set_yticks(range(len(combos)), combos, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("evidence pairs")
+    ax.set_title("median pairs until the estimate is right for good\n(over the runs right "
+                 "at the end; label: their share)", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    path = Path(out) / "convergence.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
