@@ -509,7 +509,8 @@ def test_quick_config_runs_end_to_end(tmp_path):
     conv = summary["agents"]["rlc"]["estimates"]["by_combination"]
     assert list(conv) == ["none", "color+sight", "fast+color+sight", "color+sound"]
     assert all(e["runs"] == 2 and 0.0 <= e["right_at_end"] <= 1.0 for e in conv.values())
-    assert (tmp_path / "q" / "estimates.png").stat().st_size > 10_000
+    for png in ("estimates.png", "returns.png", "convergence.png"):
+        assert (tmp_path / "q" / png).stat().st_size > 10_000
     # the prior (0.8 each) is where every run starts
     est = read_csv(tmp_path / "q" / "estimates.csv")
     prior = [float(r[5]) for r in est if r[3] == "0"]
