@@ -80,15 +80,18 @@ A person with ``fast`` makes ``drive_fast`` worth one more than ``drive_slow``; 
 
 State index (tabular learners): ``place`` (11) x ``target`` (4 targets + "settled", 5) x
 ``answer`` (none/yes/no, 3) x distance bucket (0 m, up to ``d_max``, beyond; 3) = 495
-indices. The found bits are in the observation (the paper's state) but by default not in
-the index (``found_in_state``): they never change which check is best (asking a person who
-perceives the target wins whether or not it can be here, informing wins otherwise), only
-the values, and multiplying the states by 16 left the online learner, which must find out
-per state that asking this person pays (or does not), adapting 16 times more slowly: within
-100 episodes the estimate then only mirrored the initial policy (docs/readme/hunt.md has
-the measurements). ``found_in_state = true`` gives the 7,920-index encoding. Pre-training
-the 17 policies takes a few minutes on two cores either way. The distance is reported
-exactly (the paper's Bluetooth estimate has no stated noise).
+indices, 107 of them reachable (seen in 10^6 random valid steps with random persons: checks
+happen only in rooms, corridors only drive, and with 5 m steps the middle distance bucket
+needs other ``lag_m`` / ``catch_up_m``). The found bits are in the observation (the paper's
+state) but by default not in the index (``found_in_state``): they never change which check
+is best (asking a person who perceives the target wins whether or not the object can be
+here, informing wins otherwise), only the values, and multiplying the states by 16 left the
+online learner, which must find out per state whether asking this person pays, adapting 16
+times more slowly: within 100 episodes the estimate then only mirrored the initial policy
+(docs/readme/hunt.md has the measurements). ``found_in_state = true`` gives the 7,920-index
+encoding (1,520 reachable). Pre-training the 17 policies takes a few minutes on two cores
+either way. The distance is reported exactly (the paper's Bluetooth estimate has no stated
+noise).
 
 Observation (float32): ``[place, navigation goal (next room, 6 after the last), target
 (4 = settled), answer (0 none, 1 yes, 2 no), distance in m, found_red_ball, found_chickpeas,
