@@ -531,13 +531,18 @@ def test_quick_config_is_valid_and_small():
 
 @pytest.mark.slow
 def test_full_scale_run(tmp_path):
-    """configs/scavenger-hunt.toml: 16 persons x 30 trials. What the README reports: absent
-    perceptual capabilities are found in most runs; rlc-kexp beats rl early."""
+    """configs/scavenger-hunt.toml: 16 persons x 30 trials (about 6 minutes on 2 cores).
+    What the README reports: rlc-kexp > rlc > rl in early episodes; absent capabilities end
+    right in most runs (color, which matters in three rooms only, least often); present
+    perceptual capabilities are kept in most runs."""
     cfg = load_config(ROOT / "configs" / "scavenger-hunt.toml")
     summary = run_experiment(cfg, tmp_path / "full", workers=2, plots=False,
                              log=lambda m: None)
     early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
-    assert early["rlc-kexp"] > early["rl"], early
-    by_cap = summary["agents"]["rlc-kexp"]["estimates"]["final_correct_by_capability"]
-    for cap in ("color", "sight", "sound", "fast"):
-        assert by_cap[f"{cap}=0"] > 0.8, by_cap
+    assert early["rlc-kexp"] > early["rlc"] > early["rl"], early
+    by_cap = summary["agents"]["rlc"]["estimates"]["final_correct_by_capability"]
+    for cap in ("fast", "sight", "sound"):
+        assert by_cap[f"{cap}=0"] > 0.85, by_cap
+    assert by_cap["color=0"] > 0.6, by_cap
+    for cap in ("color", "sight", "sound"):
+        assert by_cap[f"{cap}=1"] > 0.85, by_cap
