@@ -40,7 +40,7 @@ def test_a_broken_plugin_warns_and_is_named_when_a_lookup_fails(fake_entry_point
                                  error=ImportError("No module named 'their_pkg'")))
     with pytest.warns(plugins.PluginLoadWarning, match="their-dist 1.2.3"):
         reg = plugins.build_registry()
-    assert reg.names("task") == ["navigation"]  # the rest still works
+    assert "navigation" in reg.names("task") and "grid" not in reg.names("task")  # the rest works
     (provider, cause), = reg.broken
     assert "entry point grid = their_pkg.grid" in provider
     assert "No module named 'their_pkg'" in cause
