@@ -158,9 +158,11 @@ def convergence(estimates: Estimates, space, threshold: float,
     runs); ``median_steps`` / ``mean_steps`` until right for good (evidence pairs, over the
     runs right at the end); ``median_first_right`` (first time right, over runs ever right);
     ``fraction_right`` (mean share of updates on the right side); per capability the fraction
-    right at the end. With ``episodes`` (per trial), ``median_episodes`` converts the steps
-    at each run's own mean rate of evidence pairs per episode (``final_step / episodes``:
-    approximate, the rate is not constant within a run)."""
+    right at the end and ``capability_median_steps``, the median pairs until that capability
+    is right for good (over the runs where it is right at the end). With ``episodes`` (per
+    trial), ``median_episodes`` converts the steps at each run's own mean rate of evidence
+    pairs per episode (``final_step / episodes``: approximate, the rate is not constant
+    within a run)."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for agent, runs in estimates.items():
         table = {}
@@ -181,6 +183,9 @@ def convergence(estimates: Estimates, space, threshold: float,
                     name: float(np.mean([r["capability_right_for_good"][j] is not None
                                          for r in rows]))
                     for j, name in enumerate(space.names)},
+                "capability_median_steps": {
+                    name: _median_or_none([r["capability_right_for_good"][j] for r in rows])
+                    for j, name in enumerate(space.names)},
             }
             if episodes:
                 eps = [r["right_for_good"] * episodes / r["final_step"] for r in rows
@@ -189,6 +194,11 @@ def convergence(estimates: Estimates, space, threshold: float,
             table[combo] = entry
         out[agent] = table
     return out
+
+
+def _median_or_none(values) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.median(kept)) if kept else None
 
 
 def convergence_markdown(table: dict[str, dict[str, Any]], space) -> str:
@@ -208,4 +218,19 @@ def convergence_markdown(table: dict[str, dict[str, Any]], space) -> str:
         caps = " | ".join(f"{e['capability_right_at_end'][n]:.2f}" for n in space.names)
         lines.append(f"| {combo} | {e['right_at_end']:.2f} | {steps} | "
                      f"{num(e['median_first_right'])} | {e['fraction_right']:.2f} | {caps} |")
+    return "\n".join(lines)
+
+
+def capability_markdown(table: dict[str, dict[str, Any]], space) -> str:
+    """One agent's :func:`convergence` table per capability as markdown: for each person
+    and capability, the share of runs right at the end and the median evidence pairs until
+    that capability is right for good."""
+    lines = ["| person | " + " | ".join(space.names) + " |", "|" + "---|" * (1 + space.k)]
+    for combo, e in table.items():
+        cells = []
+        for n in space.names:
+            m = e["capability_median_steps"][n]
+            cells.append(f"{e['capability_right_at_end'][n]:.2f} in "
+                         + ("never" if m is None else f"{m:.0f}"))
+        lines.append(f"| {combo} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 
 from capframe.capabilities import CapabilitySpace
-from capframe.results import convergence, convergence_markdown, run_convergence
+from capframe.results import (
+    capability_markdown,
+    convergence,
+    convergence_markdown,
+    run_convergence,
+)
 
 SPACE = CapabilitySpace(("fast", "open"))  # combinations: none, fast, open, fast+open
 
@@ -61,6 +66,10 @@ def test_table_over_trials_and_the_episode_conversion():
     assert e["median_episodes"] == pytest.approx(7.5)
     assert table["fast+open"]["right_at_end"] == 1.0
     assert table["fast+open"]["median_steps"] == 0.0
+    # per capability: fast right for good at 100 and 50 (median 75), open from the prior on
+    assert e["capability_median_steps"] == {"fast": 75.0, "open": 0.0}
+    assert capability_markdown(table, SPACE).splitlines()[2] == \
+        "| open | 0.67 in 75 | 1.00 in 0 |"
     md = convergence_markdown(table, SPACE)
     assert md.splitlines()[2].startswith("| open | 0.67 | 75 (7.5) | 75 | ")
     assert len(md.splitlines()) == 4
