@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import math
 import random
+import re
 from pathlib import Path
 
 import gymnasium
@@ -386,6 +387,16 @@ def test_without_found_bits_the_state_index_is_16_times_smaller():
         assert (r, te, tr) == (r2, te2, tr2)
         if te or tr:
             s, f = small.reset_index(), full.reset_index()
+
+
+def test_readme_example_runs(capsys):
+    text = (ROOT / "docs" / "readme" / "hunt.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.DOTALL).group(1)
+    exec(compile(code, "hunt.md", "exec"), {})  # noqa: S102 (our own README example)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("room 0 target=red_ball")
+    reward, mask = lines[-1].split(" ", 1)
+    assert float(reward) in (60.0, 20.0) and mask == "[0 0 1 1 0 0]"
 
 
 def test_render_names_room_target_and_layout():
