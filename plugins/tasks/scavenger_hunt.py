@@ -42,8 +42,9 @@ field):
   "yes" also makes the robot believe it found the object. Every target is checked in every
   room, found or not: with checks only for objects not yet found, missing an object would
   *add* later checks worth 10-30 each, and a return-maximising robot would learn to miss
-  objects on purpose. The *objects found so far* (four bits, what the robot believes) tell
-  it when an object cannot be in the room. Driving on is valid only once the room's four
+  objects on purpose. The *objects found so far* (four bits, what the robot believes; in the
+  observation, in the tabular index only with ``found_in_state``) tell when an object
+  cannot be in the room. Driving on is valid only once the room's four
   targets are settled; the episode ends (``terminated``) when the last room's are.
 * **Action validity** (``has_action_validity``): with a target and no answer, ``ask`` and
   ``inform``; with an answer, ``accept`` and ``reject``; otherwise (room settled, corridor)
@@ -57,10 +58,9 @@ field):
   without it falls ``lag_m`` = 5 m behind per fast drive (> ``d_max``: one fast drive already
   costs -20), keeps the gap during a slow drive (the robot's slow speed is their pace: the
   drive after a fast one costs -10) and closes ``catch_up_m`` = 5 m at every step the
-  robot stands in a room (checks, no-ops). Answers: a person who can
-  perceive the target answers correctly with ``answer_accuracy`` = 0.95; one who cannot
-  guesses "yes" with ``guess_yes_p`` = 0.5, whatever the truth (the answer carries no
-  information). Perceiving needs ``color`` for the red ball *when a ball (red or decoy) is in
+  robot stands in a room (checks, no-ops). Answers: a person who can perceive the target
+  answers correctly with ``answer_accuracy`` = 0.95; one who cannot guesses "yes" with
+  ``guess_yes_p`` = 0.5, whatever the truth (the answer carries no information). Perceiving needs ``color`` for the red ball *when a ball (red or decoy) is in
   the room* (in a room without any ball everyone sees there is none), nothing for chickpeas,
   ``sight`` for breadsticks and ``sound`` for the speaker. The paper's person answers on a
   smartphone, so the answer does not depend on the distance.
@@ -72,8 +72,10 @@ field):
 
 Why each capability changes the optimal policy (tested on pre-trained policies): with a
 person who perceives the target, asking and accepting earns 0.95 x 80 = 76 (object there) or
-0.95 x 30 = 28.5 (not there), more than informing (60 / 20) even one step later; with one
-who guesses, the answer is worthless and informing wins (60 q + 20 (1 - q) against at most
+0.95 x 30 = 28.5 (not there), more than informing (60 / 20) even one step later (undiscounted,
+gamma = 1 as in the configs: with gamma = 0.95 the delay of asking costs more than it gains
+and the optimal robot informs most of the time, see docs/readme/hunt.md); with one who
+guesses, the answer is worthless and informing wins (60 q + 20 (1 - q) against at most
 0.5 max(80 q, 10 + 30 q) + 0.5 max(30 - 30 q, 10 + 30 q), q = P(object in this room | state)).
 A person with ``fast`` makes ``drive_fast`` worth one more than ``drive_slow``; without it
 ``drive_fast`` costs 18 more.
