@@ -60,8 +60,9 @@ field):
   drive after a fast one costs -10) and closes ``catch_up_m`` = 5 m at every step the
   robot stands in a room (checks, no-ops). Answers: a person who can perceive the target
   answers correctly with ``answer_accuracy`` = 0.95; one who cannot guesses "yes" with
-  ``guess_yes_p`` = 0.5, whatever the truth (the answer carries no information). Perceiving needs ``color`` for the red ball *when a ball (red or decoy) is in
-  the room* (in a room without any ball everyone sees there is none), nothing for chickpeas,
+  ``guess_yes_p`` = 0.5, whatever the truth (the answer carries no information).
+  Perceiving needs ``color`` for the red ball *when a ball (red or decoy) is in the room*
+  (in a room without any ball everyone sees there is none), nothing for chickpeas,
   ``sight`` for breadsticks and ``sound`` for the speaker. The paper's person answers on a
   smartphone, so the answer does not depend on the distance.
 * **C(a).** ``C(drive_fast) = {fast}``; all other actions need nothing. ``ask``/``accept``
