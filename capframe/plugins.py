@@ -52,6 +52,20 @@ def _entry_points():
         yield ep
 
 
+def _source_tree_plugins() -> list[str]:
+    """The built-in plugin modules, read from the source tree's ``pyproject.toml`` (the one
+    list of them) when capframe runs from a checkout that was never installed."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        return []
+    return list(data.get("project", {}).get("entry-points", {}).get(GROUP, {}).values())
+
+
 def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, list]:
     """Build a plugin manager. Returns ``(pm, provider_of_plugin, broken)``."""
     pm = pluggy.PluginManager(hookspecs.PROJECT)
@@ -84,9 +98,7 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
             continue
         providers[id(module)] = provider
     if not found_own:  # running from a source tree that was not installed
-        for mod in ("capframe_plugins.tasks.navigation", "capframe_plugins.learners.tabular_q",
-                    "capframe_plugins.evidence.policy", "capframe_plugins.evidence.vision",
-                    "capframe_plugins.models.joint"):
+        for mod in _source_tree_plugins():
             module = importlib.import_module(mod)
             if not pm.is_registered(module):
                 pm.register(module, name=mod)

@@ -78,3 +78,13 @@ def test_autoload_switch_loads_only_capframes_own_plugins(fake_entry_points, mon
     monkeypatch.delenv("CAPFRAME_DISABLE_PLUGIN_AUTOLOAD")
     plugins.build_registry()
     assert called == [True]  # loaded once the switch is off
+
+
+def test_a_source_tree_that_was_never_installed_finds_the_builtins(fake_entry_points,
+                                                                   monkeypatch):
+    # no entry point of capframe's own distribution: the built-ins come from pyproject.toml
+    monkeypatch.setattr(plugins, "_entry_points", lambda: iter([]))
+    reg = plugins.build_registry()
+    assert {"navigation", "manipulation", "scavenger-hunt"} <= set(reg.names("task"))
+    assert "tabular-q" in reg.names("learner") and "policy" in reg.names("evidence")
+    assert all("source tree" in s.provider for s in reg.all())
