@@ -29,8 +29,9 @@ fixed by the board (the counts are 2 / 4 / 3), so the board is the whole state.
 Actions, ``C(a)`` and the slot planner
 --------------------------------------
 ``place_{red,orange,blue}`` (``C = {}``), ``swap_{red_orange,red_blue,orange_blue}`` by the robot
-(``C = {}``), ``ask_swap_{...}`` (``C = {swap, color}``). The RL agent picks type and colours; the
-planner picks the slots *(capframe)*:
+(``C = {}``), ``ask_swap_red_orange`` (``C = {swap, color}``), ``ask_swap_red_blue`` and
+``ask_swap_orange_blue`` (``C = {swap}``). The RL agent picks type and colours; the planner picks
+the slots *(capframe)*:
 
 * ``place_X``: if an ``X`` object is outside and a slot is empty, the robot puts it into the
   empty slot that gives the highest ``phi``; ties are broken uniformly at random.
@@ -41,10 +42,29 @@ planner picks the slots *(capframe)*:
 An action that finds nothing to do (no ``X`` outside, no empty slot, a colour missing from the
 board, a person who does not swap) leaves the layout as it was.
 
-``C(ask_swap_*) = {swap, color}`` for all three: the request is one move exchanging two objects
-(``swap``), and each request names red or orange, which a person without ``color`` cannot pick
-out (the paper: "a correct exchange depends on the accurate perception of colors"). The robot's
-own actions need nothing from the person, so the mask can never disable them.
+``C(a)`` holds what a person needs for the request to *help the robot*, not everything the
+request can involve *(capframe: the paper says only that the reaction to a request "is also
+affected by" ``color``)*. Criterion: ``c`` is in ``C(a)`` when a person lacking ``c`` (having the
+other capability) answers ``a`` by raising ``phi`` less often than by wasting the step (no
+change, -10) or lowering ``phi``. Exact over the 5,400 states (boards holding both colours;
+P(raise) vs P(unchanged or lower)):
+
+* ``ask_swap_red_orange``: both 0.50 vs 0.25; ``swap`` only 0.19 vs 0.63; ``color`` only 0 vs 1.
+* ``ask_swap_red_blue``: both 0.43 vs 0.24; ``swap`` only 0.57 vs 0.20; ``color`` only 0 vs 1.
+* ``ask_swap_orange_blue``: both 0.60 vs 0.25; ``swap`` only 0.57 vs 0.20; ``color`` only 0 vs 1.
+
+So ``C(ask_swap_red_orange) = {swap, color}`` (without ``color`` the person takes any two warm
+objects, two of one colour 7 times in 15 on a full board) and ``C(ask_swap_red_blue) =
+C(ask_swap_orange_blue) = {swap}``: blue is told apart, and a warm-blue exchange that raises
+the grouping as the person sees it (red and orange merged) mostly raises the true one; taking
+an orange for a red even gives the person more pairs to choose from. The pre-trained policies
+agree: the one for a person with only ``swap`` asks almost only for swaps with blue (README
+section). ``tests/plugins/test_manipulation.py`` derives ``C(a)`` by this criterion from the
+person model and compares. With ``{swap, color}`` for all three the mask would take from a
+person with only ``swap`` exactly the requests that help them once ``color`` drops below
+``d``, and ``color`` could not be estimated apart from ``swap`` (every action depending on
+one would depend on both). The robot's own actions need nothing from the person, so the mask
+can never disable them.
 
 The person
 ----------
@@ -260,7 +280,7 @@ class ManipulationTask(Task):
         "swap_red_orange", "swap_red_blue", "swap_orange_blue",
         "ask_swap_red_orange", "ask_swap_red_blue", "ask_swap_orange_blue",
     )
-    action_requirements = ((),) * 6 + (("swap", "color"),) * 3
+    action_requirements = ((),) * 6 + (("swap", "color"), ("swap",), ("swap",))
     n_discrete_states = N_STATES
 
     def __init__(self, capabilities=None, params: ManipulationParams | None = None,

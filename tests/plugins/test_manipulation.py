@@ -16,6 +16,7 @@ from collections import Counter
 from math import factorial
 from pathlib import Path
 
+import attrs
 import gymnasium
 import numpy as np
 import pytest
@@ -119,10 +120,10 @@ def test_actions_capabilities_and_requirements():
         "swap_red_orange", "swap_red_blue", "swap_orange_blue",
         "ask_swap_red_orange", "ask_swap_red_blue", "ask_swap_orange_blue")
     assert task.action_space.n == 9
-    assert task.action_requirements[:6] == ((),) * 6
-    assert all(set(r) == {"color", "swap"} for r in task.action_requirements[6:])
     mat = task.requirement_matrix
-    assert mat.shape == (9, 2) and not mat[:6].any() and mat[6:].all()
+    assert mat.shape == (9, 2)
+    assert [set(np.array(task.capability_names)[row]) for row in mat] == [
+        set(r) for r in task.action_requirements]
     assert task.observation_space == gymnasium.spaces.MultiDiscrete([4] * 9)
 
 
@@ -551,6 +552,61 @@ def test_improving_is_the_best_swap_and_improve_p_is_honoured():
         assert m.grouping(task.board) < m.grouping(B(board))
 
 
+def answers(caps: str, action: int, boards) -> tuple[float, float]:
+    """Fractions of a person's answers to ``action`` over ``boards`` that raise ``phi``, and
+    that leave the layout unchanged or lower ``phi``."""
+    phi = m.tables()[0]
+    task = ManipulationTask(capabilities=caps)
+    task.reset_index(seed=6)
+    up = bad = 0
+    for board in boards:
+        task.set_board(board)
+        before = task.code
+        task.step_index(action)
+        up += phi[task.code] > phi[before]
+        bad += task.code == before or phi[task.code] < phi[before]
+    return up / len(boards), bad / len(boards)
+
+
+def test_each_request_requires_exactly_the_capabilities_its_help_depends_on():
+    """``C(a)`` derived from the person model (module docstring): ``c`` is in ``C(a)`` when a
+    person lacking ``c`` (having the other capability) answers ``a`` by raising ``phi`` less
+    often than by wasting the step or lowering ``phi``. Each answer counts -1, 0 or +1, so the
+    difference of the two fractions has a standard error of at most 1/sqrt(n); every decision
+    must be clear of 0 by 4 of them."""
+    task = ManipulationTask()
+    names = task.capability_names
+    n = 1000
+    boards = random_boards(n, seed=6)
+    margin = 4 / math.sqrt(n)
+    for a in (ASK_RO, ASK_RB, ASK_OB):
+        up, bad = answers("+".join(names), a, boards)
+        assert up - bad > margin, (task.action_names[a], up, bad)  # it helps everyone able
+        derived = set()
+        for c in names:
+            up, bad = answers("+".join(x for x in names if x != c) or "none", a, boards)
+            assert abs(up - bad) > margin, (task.action_names[a], c, up, bad)
+            if up < bad:
+                derived.add(c)
+        assert set(task.action_requirements[a]) == derived, task.action_names[a]
+
+
+def test_the_robots_own_actions_need_nothing_from_the_person():
+    """The six robot actions have the same outcome for every person (same random draws), so
+    their ``C(a)`` is empty."""
+    combos = ("none", "color", "swap", "color+swap")
+    tasks = {c: ManipulationTask(capabilities=c) for c in combos}
+    for board in random_boards(200, seed=7):
+        for a in range(6):
+            outcomes = set()
+            for task in tasks.values():
+                task.reset_index(seed=7)
+                task.set_board(board)
+                outcomes.add((task.step_index(a), tuple(task.board)))
+            assert len(outcomes) == 1, (board, a)
+            assert tasks["none"].action_requirements[a] == ()
+
+
 # ------------------------------------------------------------------------------------------
 # gymnasium, the fast path and the conformance kit
 # ------------------------------------------------------------------------------------------
@@ -704,6 +760,21 @@ def test_both_configs_are_the_papers_parameters():
     assert full.experiment.trials == 20 and full.experiment.agents == ("rl", "rlc", "rlc-kexp")
 
 
+def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
+    """configs/manipulation-robust.toml differs from the paper-scale config only by the three
+    settings of configs/navigation-robust.toml."""
+    full = load_config(REPO / "configs" / "manipulation.toml")
+    robust = load_config(REPO / "configs" / "manipulation-robust.toml")
+    nav = load_config(REPO / "configs" / "navigation-robust.toml")
+    assert robust.agent.evidence_min_visits == nav.agent.evidence_min_visits > 0
+    assert robust.capability_model.params == nav.capability_model.params
+    assert robust.evidence[0].params == nav.evidence[0].params
+    assert robust.evidence[0].params.variant == "masked-combination"
+    assert attrs.evolve(robust.agent, evidence_min_visits=0) == full.agent
+    assert (robust.task, robust.learner, robust.experiment, robust.pretrain) == (
+        full.task, full.learner, full.experiment, full.pretrain)
+
+
 @pytest.mark.slow
 def test_full_scale_manipulation(tmp_path):
     """configs/manipulation.toml (about 5 minutes on 2 cores): each capability changes the
@@ -718,5 +789,12 @@ def test_full_scale_manipulation(tmp_path):
     asks = {c: float(np.mean(bank[f"combination{c}.q"].argmax(axis=1) >= ASK_RO))
             for c in range(4)}
     assert asks[NONE] == asks[COLOR] == 0.0 and asks[SWAP] > 0.1 and asks[BOTH] > 0.1
+    # C(a) as the policies see it: the policy for a person with only swap (almost) never
+    # asks for what needs color, and asks for the other requests as often as with color
+    greedy = {c: bank[f"combination{c}.q"].argmax(axis=1) for c in (SWAP, BOTH)}
+    requirements = ManipulationTask().action_requirements
+    for a in (ASK_RO, ASK_RB, ASK_OB):
+        ratio = np.sum(greedy[SWAP] == a) / np.sum(greedy[BOTH] == a)
+        assert (ratio < 0.1) if "color" in requirements[a] else (ratio > 0.5), (a, ratio)
     early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
     assert early["rlc-kexp"] > early["rlc"] and early["rlc-kexp"] > early["rl"], early
