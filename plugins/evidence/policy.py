@@ -23,8 +23,12 @@ Three variants (``variant``) of what a combination predicts once actions are mas
 * ``masked-combination``: a robot that may not use the masked actions behaves, under
   hypothesis ``c``, like the robot pre-trained for ``c`` without the masked capabilities;
   the prediction is ``pi*(. | s, c & E)`` over the enabled actions, ``E`` being the
-  capabilities whose actions are all enabled. A masked capability then gets no evidence
-  either way (it is neither confirmed nor refuted by behaviour that cannot show it).
+  capabilities that are not masked: all but those that some action requires and that no
+  enabled action requires. A masked capability then gets no evidence either way (it is
+  neither confirmed nor refuted by behaviour that cannot show it). Where an action requires
+  several capabilities (manipulation: ``ask_swap_red_orange`` needs ``swap`` and ``color``),
+  masking it for one of them leaves the others in ``E`` as long as another enabled action
+  still requires them.
 """
 
 from __future__ import annotations
@@ -131,12 +135,14 @@ class PolicyEvidence(EvidenceSource):
         return self._reliable_states
 
     def _available(self, mask: np.ndarray) -> int:
-        """Bits of the capabilities whose actions are all enabled under ``mask``."""
+        """Bits of the capabilities not masked under ``mask``: all but those that some action
+        requires and no enabled action does."""
         req = self.context.requirements
         if req is None:
             raise ConfigError("policy evidence variant 'masked-combination' needs the task's "
                               "action requirements in the evidence context")
-        blocked = (np.asarray(req, dtype=bool) & ~mask[:, None]).any(axis=0)
+        req = np.asarray(req, dtype=bool)
+        blocked = req.any(axis=0) & ~(req & mask[:, None]).any(axis=0)
         return sum(1 << j for j, b in enumerate(blocked) if not b)
 
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:

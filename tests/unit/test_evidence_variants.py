@@ -234,9 +234,11 @@ def test_masked_combination_with_mixed_masks_by_hand(bank_cls, likelihood):
                                              likelihood=likelihood), rtol=1e-12)
 
 
-def test_an_action_needing_two_capabilities_blocks_both():
-    """With a fourth action needing fast and open, masking it alone leaves no capability
-    all of whose actions are enabled: every hypothesis scores as ``none``."""
+def test_an_action_needing_two_capabilities_masks_only_what_no_enabled_action_needs():
+    """A fourth action needs fast and open. With open missing (open_door and it masked) the
+    fast action still shows ``fast``: only open is masked, and ``c`` is scored as ``c & fast``.
+    A capability is masked when some action needs it and no enabled action does, so with
+    only the fourth action masked nothing is (``c`` scored as itself)."""
     req = np.vstack([REQ, [[True, True]]])
     q4 = {c: [row + [0.5 * c] for row in Q[c]] for c in range(4)}
     policies = []
@@ -248,11 +250,15 @@ def test_an_action_needing_two_capabilities_blocks_both():
     src = PolicyEvidence(PolicyEvidenceParams(variant="masked-combination"))
     src.bind(EvidenceContext(capability_space=SPACE, n_actions=4, bank=bank,
                              requirements=req))
-    mask = [True, True, True, False]
-    batch = EvidenceBatch.of([0, 1, 2], [1, 2, 0], np.array([mask] * 3))
-    got = src.log_likelihood(batch)
-    expected = sum(math.log(ref_probs(q4[0][s], mask)[a]) for s, a in zip([0, 1, 2], [1, 2, 0]))
-    np.testing.assert_allclose(got, [expected] * 4, rtol=1e-12)
+    states, actions = [0, 1, 2], [1, 0, 1]
+    for mask, keep in (([True, True, False, False], FAST), ([True, False, True, False], OPEN),
+                       ([True, True, True, False], FAST | OPEN), ([True, False, False, False], 0)):
+        got = src.log_likelihood(EvidenceBatch.of(states, [a if mask[a] else 0 for a in actions],
+                                                  np.array([mask] * 3)))
+        expected = [sum(math.log(ref_probs(q4[c & keep][s], mask)[a if mask[a] else 0])
+                        for s, a in zip(states, actions)) for c in range(4)]
+        np.testing.assert_allclose(got, expected, rtol=1e-12)
+        assert (len(set(np.round(got, 12))) > 1) == (keep != 0)
 
 
 def test_masked_combination_leaves_the_masked_marginal_at_its_prior():
