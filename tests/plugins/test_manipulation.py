@@ -762,7 +762,7 @@ def test_both_configs_are_the_papers_parameters():
 
 def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
     """configs/manipulation-robust.toml differs from the paper-scale config only by the three
-    settings of configs/navigation-robust.toml."""
+    settings of configs/navigation-robust.toml and the all-capable start."""
     full = load_config(REPO / "configs" / "manipulation.toml")
     robust = load_config(REPO / "configs" / "manipulation-robust.toml")
     nav = load_config(REPO / "configs" / "navigation-robust.toml")
@@ -771,8 +771,10 @@ def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
     assert robust.evidence[0].params == nav.evidence[0].params
     assert robust.evidence[0].params.variant == "masked-combination"
     assert attrs.evolve(robust.agent, evidence_min_visits=0) == full.agent
-    assert (robust.task, robust.learner, robust.experiment, robust.pretrain) == (
-        full.task, full.learner, full.experiment, full.pretrain)
+    assert robust.experiment.init == "all-capable" and full.experiment.init == "random"
+    assert attrs.evolve(robust.experiment, init="random") == full.experiment
+    assert (robust.task, robust.learner, robust.pretrain) == (
+        full.task, full.learner, full.pretrain)
 
 
 @pytest.mark.slow
