@@ -75,7 +75,7 @@ Why each capability changes the optimal policy (tested on pre-trained policies):
 person who perceives the target, asking and accepting earns 0.95 x 80 = 76 (object there) or
 0.95 x 30 = 28.5 (not there), more than informing (60 / 20) even one step later (undiscounted,
 gamma = 1 as in the configs: with gamma = 0.95 the delay of asking costs more than it gains
-and the optimal robot informs most of the time, see docs/readme/hunt.md); with one who
+and the optimal robot informs most of the time, see docs/results/scavenger-hunt.md); with one who
 guesses, the answer is worthless and informing wins (60 q + 20 (1 - q) against at most
 0.5 max(80 q, 10 + 30 q) + 0.5 max(30 - 30 q, 10 + 30 q), q = P(object in this room | state)).
 A person with ``fast`` makes ``drive_fast`` worth one more than ``drive_slow``; without it
@@ -91,7 +91,7 @@ is best (asking a person who perceives the target wins whether or not the object
 here, informing wins otherwise), only the values, and multiplying the states by 16 left the
 online learner, which must find out per state whether asking this person pays, adapting 16
 times more slowly: within 100 episodes the estimate then only mirrored the initial policy
-(docs/readme/hunt.md has the measurements). ``found_in_state = true`` gives the 7,920-index
+(docs/results/scavenger-hunt.md has the measurements). ``found_in_state = true`` gives the 7,920-index
 encoding (1,520 reachable). Pre-training the 17 policies takes a few minutes on two cores
 either way. The distance is reported exactly (the paper's Bluetooth estimate has no stated
 noise).
@@ -167,7 +167,7 @@ class ScavengerHuntParams:
     """Whether the found bits are part of the discrete state index (7,920 states instead of
     495). They are in the observation either way (the paper's state); they change values,
     not the best check, and in the index they make online learning 16 times slower per
-    state (measured in docs/readme/hunt.md)."""
+    state (measured in docs/results/scavenger-hunt.md)."""
     reward_drive_fast: float = -1.0
     """``drive_fast`` with ``d <= d_max`` after it."""
     reward_drive_slow: float = -2.0

@@ -390,7 +390,7 @@ def test_without_found_bits_the_state_index_is_16_times_smaller():
 
 
 def test_readme_example_runs(capsys):
-    text = (ROOT / "docs" / "readme" / "hunt.md").read_text()
+    text = (ROOT / "docs" / "results" / "scavenger-hunt.md").read_text()
     code = re.search(r"```python\n(.*?)```", text, re.DOTALL).group(1)
     exec(compile(code, "hunt.md", "exec"), {})  # noqa: S102 (our own README example)
     lines = capsys.readouterr().out.strip().splitlines()
