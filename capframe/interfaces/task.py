@@ -33,6 +33,9 @@ class Task(gym.Env, abc.ABC):
       ``discretize(step(a)[0]) == step_index(a)[0]`` for the same random stream.
     * Randomness comes only from the generator seeded by ``reset(seed=...)`` (a
       ``random.Random`` seeded from gymnasium's ``np_random`` for per-step speed).
+    * Optional state features for function approximation: :meth:`state_features` gives one
+      feature vector per state index (default ``None``: learners use a one-hot code of the
+      index), so that a network learner works on the same fast path as a tabular one.
     * Optional action validity: a task whose actions are not all meaningful everywhere sets
       ``has_action_validity = True`` and returns the valid actions of a state index from
       :meth:`valid_actions` (a tuple, the same object for the same set). Learners and
@@ -124,6 +127,14 @@ class Task(gym.Env, abc.ABC):
     def valid_actions(self, state_index: int) -> tuple[int, ...] | None:
         """The actions valid in a state (only called when ``has_action_validity``); None
         means all of them."""
+        return None
+
+    def state_features(self) -> np.ndarray | None:
+        """A ``(n_discrete_states, d)`` float array: row ``i`` is the input a function
+        approximator (e.g. the DQN learner) sees for state index ``i``. ``None`` (the
+        default) means no task-specific encoding: learners use a one-hot code of the index.
+        Override with an encoding that lets values generalise between states (e.g. the
+        decoded observation, or one-hot codes of its parts)."""
         return None
 
     # -- to implement -----------------------------------------------------------------------

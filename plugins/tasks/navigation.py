@@ -45,6 +45,12 @@ Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
   instead of computing the normal deviate (same stream, same distribution, exact).
 * Discretisation (:meth:`NavigationTask.discretize`) for tabular learners: cell (42) x
   rounded perceived distance clipped to 0..2 (3) x door states (4) = 504 states.
+* State features (:meth:`NavigationTask.state_features`) for network learners: each state
+  index decoded into one-hot codes of x (7), y (6) and the distance bucket (3) plus the two
+  door bits, 18 inputs. The paper gives no representation; one-hot parts let a small network
+  tell cells apart next to the walls (a raw ``x``/``y`` pair is a poor input for a map
+  whose values jump across a wall), while sharing what rows, columns and doors have in
+  common, which a one-hot code of the whole index (504 inputs) cannot.
 """
 
 from __future__ import annotations
@@ -283,6 +289,21 @@ class NavigationTask(Task):
         if d > 2 or (shift and (u >= shift[0][0] or u < 1.0 - shift[0][0])):
             d = self._bucket()  # |noise| >= 0.5 moves the rounding (never at sigma = 0.05)
         return (self.cell * 3 + d) * 4 + self.door_bits, reward, terminated, truncated
+
+    def state_features(self) -> np.ndarray:
+        """``(504, 18)`` float32: one-hot x, one-hot y, one-hot distance bucket, door bits."""
+        n = self.n_discrete_states
+        idx = np.arange(n)
+        doors, rest = idx % 4, idx // 4
+        dist, cell = rest % N_DIST, rest // N_DIST
+        x, y = cell % WIDTH, cell // WIDTH
+        out = np.zeros((n, WIDTH + HEIGHT + N_DIST + 2), dtype=np.float32)
+        out[idx, x] = 1.0
+        out[idx, WIDTH + y] = 1.0
+        out[idx, WIDTH + HEIGHT + dist] = 1.0
+        out[:, -2] = doors & 1
+        out[:, -1] = doors >> 1
+        return out
 
     def valid_actions(self, state_index: int):
         return self._valid[state_index] if self.has_action_validity else None
