@@ -1,4 +1,6 @@
-"""Files that run no code when loaded: ``.npz`` (``allow_pickle=False``) plus a JSON manifest.
+"""Files that run no code when loaded: ``.npz`` (``allow_pickle=False``) or ``.safetensors``
+(chosen by the file's suffix; safetensors needs the ``safetensors`` package, e.g. the ``dqn``
+extra) plus a JSON manifest.
 
 The manifest holds a SHA-256 of the array file and free metadata (task, spaces, capability
 names, parameters). Loading checks the checksum before parsing, refuses object arrays, and
@@ -67,9 +69,13 @@ def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str,
     for k, v in arrays.items():
         if np.asarray(v).dtype == object:
             raise CheckpointError(f"array {k!r} has dtype object, which cannot be saved safely")
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    atomic_write_bytes(path, buf.getvalue())
+    if _is_safetensors(path):
+        data = _safetensors().save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
+    else:
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        data = buf.getvalue()
+    atomic_write_bytes(path, data)
     manifest = {
         "format": FORMAT,
         "file": path.name,
@@ -117,11 +123,17 @@ def load_arrays(
         ]
         if bad:
             raise CheckpointError(f"{path} was saved for something else: " + "; ".join(bad))
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise CheckpointError(f"{path}: not a plain-array npz file ({exc})") from None
+    if _is_safetensors(path):
+        try:
+            arrays = dict(_safetensors().load(path.read_bytes()))
+        except Exception as exc:  # safetensors raises its own error types
+            raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from None
+    else:
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            raise CheckpointError(f"{path}: not a plain-array npz file ({exc})") from None
     declared = manifest.get("arrays", {})
     for k, v in arrays.items():
         want = declared.get(k)
@@ -130,6 +142,19 @@ def load_arrays(
                 f"{path}: array {k!r} has shape {list(v.shape)}, manifest says {want}"
             )
     return arrays, meta
+
+
+def _is_safetensors(path: Path) -> bool:
+    return path.suffix == ".safetensors"
+
+
+def _safetensors():
+    try:
+        import safetensors.numpy
+    except ImportError:
+        raise CheckpointError("a .safetensors file needs the safetensors package "
+                              "(pip install 'capframe[dqn]'); or use a .npz path") from None
+    return safetensors.numpy
 
 
 def _normal(v):
