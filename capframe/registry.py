@@ -47,6 +47,10 @@ class ComponentSpec:
     """One line shown by ``capframe plugins``."""
     gym_id: str | None = None
     """For tasks: the gymnasium id (``capframe/Name-v0``)."""
+    bank: Any = None
+    """For learners whose policy bank is not one learner per combination (e.g. one
+    capability-conditioned network): an object with ``pretrain(cfg, workers) -> PolicyBank``
+    and ``load(cfg, path) -> PolicyBank``. ``None``: the default bank."""
     provider: str = "?"
     """Filled in by the registry: ``distribution version (entry point)``."""
 
