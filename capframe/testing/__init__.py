@@ -212,8 +212,9 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
     done.append("deterministic under a seed")
 
     rng = np.random.default_rng(seed)
-    perturbed = {k: (v + rng.normal(size=v.shape)) if np.issubdtype(v.dtype, np.floating)
-                 else v for k, v in sa.items()}
+    # perturbed in each array's own dtype, so a float32 learner can store it exactly
+    perturbed = {k: (v + rng.normal(size=v.shape)).astype(v.dtype)
+                 if np.issubdtype(v.dtype, np.floating) else v for k, v in sa.items()}
     a.load_state_dict(perturbed)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "learner.npz"
