@@ -79,6 +79,7 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
         providers[id(module)] = provider
     if not found_own:  # running from a source tree that was not installed
         for mod in ("capframe_plugins.tasks.navigation", "capframe_plugins.learners.tabular_q",
+                    "capframe_plugins.learners.dqn",
                     "capframe_plugins.evidence.policy", "capframe_plugins.models.joint"):
             module = importlib.import_module(mod)
             if not pm.is_registered(module):

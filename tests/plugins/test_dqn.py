@@ -1,0 +1,363 @@
+"""The torch DQN learners: learning a trivial task, determinism, checkpoints, masks, the
+hand-written gradient against autograd, and the capability-conditioned bank."""
+
+from __future__ import annotations
+
+import functools
+import random
+
+import attrs
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from capframe.agent import PretrainParams, greedy_return, pretrain_policy  # noqa: E402
+from capframe.checkpoint import load_arrays, save_arrays  # noqa: E402
+from capframe.errors import CheckpointError, ConfigError  # noqa: E402
+from capframe.plugins import get_registry  # noqa: E402
+from capframe.testing import ChainTask  # noqa: E402
+from capframe_plugins.learners.dqn import (  # noqa: E402
+    DQN,
+    ConditionedBank,
+    DQNParams,
+    condition_codes,
+    conditioned_master,
+)
+from capframe_plugins.tasks.navigation import NavigationTask  # noqa: E402
+
+LEFT, RIGHT = 0, 1
+GAMMA = 0.9
+# states 0..4 in a row; start at 0; reward 1 on reaching 4 (terminal), else 0
+Chain = functools.partial(ChainTask, n=5, max_steps=20)
+# small and quick: CI runs these on a loaded 2-core machine
+SMALL = DQNParams(gamma=GAMMA, hidden=(32,), learning_starts=64, train_freq=2,
+                  target_update=100, lr=3e-3, batch_size=32, buffer_size=5000)
+REG = get_registry()
+
+
+def make(task=None, params=SMALL) -> DQN:
+    return REG.get("learner", "dqn").factory(params, task=task or Chain())
+
+
+def trained(seed_params=SMALL, episodes=200, seed=0) -> DQN:
+    task = Chain()
+    task.reset_index(seed=seed)
+    lr = make(task, seed_params)
+    pretrain_policy(task, lr, PretrainParams(epsilon_start=1.0, epsilon_end=0.3), episodes,
+                    random.Random(seed))
+    return lr
+
+
+@pytest.fixture(scope="module")
+def chain_learner():
+    return trained()
+
+
+def test_dqn_solves_the_chain_with_the_optimal_values(chain_learner):
+    lr = chain_learner
+    assert [lr.greedy_action(s) for s in range(4)] == [RIGHT] * 4
+    assert greedy_return(Chain(), lr, 5, seed=1) == 1.0
+    # Q*(s, right) = gamma^(3 - s): 0.729, 0.81, 0.9, 1.0 (the terminal row is never a target)
+    q = lr.batch_action_values(range(4))
+    np.testing.assert_allclose(q[:, RIGHT], [GAMMA ** (3 - s) for s in range(4)], atol=0.08)
+    assert lr.steps > 0 and sum(lr.visits) == lr.steps
+
+
+def test_one_seed_gives_identical_parameters_and_actions_another_does_not(chain_learner):
+    again = trained()
+    a, b = chain_learner.state_dict(), again.state_dict()
+    assert a.keys() == b.keys()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    states = range(5)
+    assert [chain_learner.greedy_action(s) for s in states] == \
+        [again.greedy_action(s) for s in states]
+    # another seed: other initial weights
+    assert not np.array_equal(make(params=attrs.evolve(SMALL, seed=1)).state_dict()[
+        "layer0.weight"], make().state_dict()["layer0.weight"])
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".npz"])
+def test_save_load_after_perturbing_restores_parameters_and_actions(chain_learner, tmp_path,
+                                                                    suffix):
+    lr = chain_learner.copy()
+    rng = np.random.default_rng(3)
+    perturbed = {k: (v + rng.normal(size=v.shape)).astype(v.dtype) if v.dtype.kind == "f"
+                 else v for k, v in lr.state_dict().items()}
+    lr.load_state_dict(perturbed)
+    path = tmp_path / f"dqn{suffix}"
+    lr.save(path)
+    assert (tmp_path / f"dqn{suffix}.json").is_file()
+    fresh = make()
+    fresh.load(path)
+    got = fresh.state_dict()
+    assert all(np.array_equal(got[k], perturbed[k]) for k in perturbed)
+    states = range(5)
+    assert [fresh.greedy_action(s) for s in states] == [lr.greedy_action(s) for s in states]
+    np.testing.assert_array_equal(fresh.batch_action_values(states),
+                                  lr.batch_action_values(states))
+    # the perturbation really changed something
+    assert not np.array_equal(perturbed["layer0.weight"],
+                              chain_learner.state_dict()["layer0.weight"])
+
+
+def test_loading_into_another_task_or_shape_fails_with_saved_and_expected(chain_learner,
+                                                                         tmp_path):
+    path = tmp_path / "dqn.safetensors"
+    chain_learner.save(path)
+    longer = make(ChainTask(n=7))
+    with pytest.raises(CheckpointError, match=r"n_states: saved 5, expected 7"):
+        longer.load(path)
+    wider = make(params=attrs.evolve(SMALL, hidden=(16,)))
+    with pytest.raises(CheckpointError, match=r"hidden"):
+        wider.load(path)
+    with pytest.raises(CheckpointError, match=r"saved shape \(5, 32\), expected \(5, 16\)"):
+        wider.load_state_dict(chain_learner.state_dict())
+    nav = make(NavigationTask())
+    with pytest.raises(CheckpointError, match="task: saved 'ChainTask', expected "
+                                              "'NavigationTask'"):
+        nav.load(path)
+    before = wider.state_dict()
+    bad = chain_learner.state_dict()
+    bad["layer0.bias"] = np.full_like(bad["layer0.bias"], np.nan)
+    with pytest.raises(CheckpointError, match="non-finite"):
+        chain_learner.copy().load_state_dict(bad)
+    assert all(np.array_equal(before[k], v) for k, v in wider.state_dict().items())
+
+
+def _with_output_bias(lr: DQN, bias) -> DQN:
+    """Zero the last layer's weights and set its bias: Q(s, .) = bias in every state, for
+    the online and the target network."""
+    state = lr.state_dict()
+    last = max(int(k.split(".")[0][5:]) for k in state if k.startswith("layer"))
+    for prefix in ("", "target."):
+        state[f"{prefix}layer{last}.weight"][:] = 0.0
+        state[f"{prefix}layer{last}.bias"][:] = bias
+    lr.load_state_dict(state)
+    return lr
+
+
+def test_a_masked_action_of_highest_value_is_never_selected():
+    lr = _with_output_bias(make(params=attrs.evolve(SMALL, hidden=(8,))), [1.0, 2.0])
+    for s in range(5):
+        assert lr.greedy_action(s) == RIGHT  # the best action when enabled
+        assert lr.greedy_action(s, [LEFT]) == LEFT
+    nav = _with_output_bias(make(NavigationTask(), attrs.evolve(SMALL, hidden=(8,))),
+                            [0, 0, 0, 0, 0, 0, 0, 0, 100.0])
+    walk = list(range(8))
+    assert all(nav.greedy_action(s, walk) != 8 for s in range(504))
+    assert all(nav.greedy_action(s) == 8 for s in range(0, 504, 50))
+
+
+def test_a_masked_action_of_highest_value_is_never_bootstrapped_from():
+    # Q_target(s', .) = (0, 10) everywhere; transitions (0, left, r=0, s'=1) whose next mask
+    # allows only `left`: the target must be gamma * 0, never gamma * 10
+    p = attrs.evolve(SMALL, hidden=(8,), learning_starts=10 ** 9, target_update=10 ** 9)
+    lr = _with_output_bias(make(params=p), [0.0, 10.0])
+    for _ in range(40):
+        lr.update(0, LEFT, 0.0, 1, False, False, next_enabled=[LEFT])
+    s, a, s2, m, r, disc = lr._batch()
+    assert torch.equal(lr._targets(s2, m, r, disc), torch.zeros(p.batch_size))
+    # the same transitions without the mask bootstrap from the masked action's 10
+    free = _with_output_bias(make(params=p), [0.0, 10.0])
+    for _ in range(40):
+        free.update(0, LEFT, 0.0, 1, False, False)
+    s, a, s2, m, r, disc = free._batch()
+    np.testing.assert_allclose(free._targets(s2, m, r, disc).numpy(), GAMMA * 10.0, rtol=1e-6)
+    # terminated: no bootstrap at all
+    done = _with_output_bias(make(params=p), [0.0, 10.0])
+    for _ in range(40):
+        done.update(0, LEFT, 1.0, 1, True, False)
+    s, a, s2, m, r, disc = done._batch()
+    assert torch.equal(done._targets(s2, m, r, disc), torch.ones(p.batch_size))
+
+
+def test_learning_with_a_mask_converges_to_the_masked_target():
+    # Q(0, left) <- 1 + gamma * max_{a' in {left}} Q_target(1, a'); Q_target(1, right) = 50
+    p = attrs.evolve(SMALL, hidden=(8,), learning_starts=1, train_freq=1,
+                     target_update=10 ** 9, lr=0.01)
+    lr = _with_output_bias(make(params=p), [0.0, 50.0])
+    target_left = lr.action_values(1)[LEFT]
+    for _ in range(1500):
+        lr.update(0, LEFT, 1.0, 1, False, False, next_enabled=[LEFT])
+    assert lr.action_values(0)[LEFT] == pytest.approx(1.0 + GAMMA * target_left, abs=0.1)
+
+
+def test_empty_next_mask_is_refused():
+    with pytest.raises(ValueError, match="next_enabled is empty"):
+        make().update(0, 0, 0.0, 1, False, False, next_enabled=[])
+
+
+def test_the_hand_written_step_equals_autograd_huber_adam_and_clipping():
+    for feats, huber, clip in ((None, 1.0, 10.0), ("task", 0.5, 0.05)):
+        task = NavigationTask()
+        p = attrs.evolve(SMALL, hidden=(16, 12), huber_delta=huber, max_grad_norm=clip,
+                         features="one-hot" if feats is None else "task", lr=0.01,
+                         learning_starts=10 ** 9)  # fill the buffer without training
+        lr = make(task, p)
+        rng = random.Random(0)
+        for _ in range(200):
+            lr.update(rng.randrange(504), rng.randrange(9), rng.uniform(-50, 50),
+                      rng.randrange(504), rng.random() < 0.1, False)
+        # torch's own machinery on a copy of the same parameters
+        names = lr._names()
+        ref = [torch.tensor(lr.state_dict()[n], requires_grad=True) for n in names]
+        opt = torch.optim.Adam(ref, lr=p.lr)
+        for _ in range(3):
+            s, a, s2, m, r, disc = lr._batch()
+            y = lr._targets(s2, m, r, disc)
+            x = lr._F[s] if lr._F is not None else None
+            h = ref[0][s] + ref[1] if x is None else x @ ref[0] + ref[1]
+            for j in range(2, len(ref), 2):
+                h = torch.relu(h) @ ref[j] + ref[j + 1]
+            loss = torch.nn.functional.huber_loss(h.gather(1, a[:, None])[:, 0], y,
+                                                  delta=huber)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(ref, clip)
+            opt.step()
+            lr._gradient(s, a, y)
+            lr._adam_step()
+        got = lr.state_dict()
+        for n, t in zip(names, ref):
+            np.testing.assert_allclose(got[n], t.detach().numpy(), rtol=1e-4, atol=1e-6)
+
+
+def test_params_validation_messages():
+    p = DQNParams()
+    assert (p.gamma, p.hidden, p.batch_size, p.train_freq, p.device) == \
+        (0.95, (64, 64), 32, 4, "cpu")
+    with pytest.raises(ValueError, match="hidden must be a non-empty list"):
+        DQNParams(hidden=())
+    with pytest.raises(ValueError, match="hidden"):
+        DQNParams(hidden=(64, 0))
+    with pytest.raises(ValueError, match=r"device must be one of \['cpu', 'cuda', 'auto'\]"):
+        DQNParams(device="tpu")
+    with pytest.raises(ValueError, match="gamma"):
+        DQNParams(gamma=1.5)
+    with pytest.raises(ConfigError, match="learner.batch_size: batch_size must be >= 1"):
+        REG.get("learner", "dqn").parse_params({"batch_size": 0}, "learner")
+    with pytest.raises(ConfigError, match="did you mean 'hidden'"):
+        REG.get("learner", "dqn").parse_params({"hiden": [3]}, "learner")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
+def test_cuda_without_a_device_is_a_clear_error_and_auto_falls_back_to_cpu():
+    with pytest.raises(ConfigError, match="no CUDA device"):
+        make(params=attrs.evolve(SMALL, device="cuda"))
+    assert make(params=attrs.evolve(SMALL, device="auto")).device.type == "cpu"
+
+
+def test_navigation_state_features_decode_the_state_index():
+    task = NavigationTask()
+    f = task.state_features()
+    assert f.shape == (504, 7 + 6 + 3 + 2) and f.dtype == np.float32
+    rng = np.random.default_rng(0)
+    obs, info = task.reset(seed=0)
+    for _ in range(300):
+        row = f[info["state_index"]]
+        x, y, dist, d1, d2 = obs
+        assert np.flatnonzero(row[:7]).tolist() == [int(x)]
+        assert np.flatnonzero(row[7:13]).tolist() == [int(y)]
+        assert np.flatnonzero(row[13:16]).tolist() == [min(max(int(dist + 0.5), 0), 2)]
+        assert row[16:].tolist() == [d1, d2]
+        obs, _, te, tr, info = task.step(int(rng.integers(9)))
+        if te or tr:
+            obs, info = task.reset()
+    assert len({r.tobytes() for r in f}) == 504  # no two states share an input
+
+
+def test_a_task_without_features_gets_a_one_hot_input():
+    lr = make(Chain())
+    assert lr.features is None and lr.in_dim == 5  # the first layer is an embedding
+    nav = make(NavigationTask(), attrs.evolve(SMALL, features="one-hot"))
+    assert nav.in_dim == 504
+
+
+# -- the capability-conditioned network -------------------------------------------------
+
+
+def test_condition_codes():
+    codes = condition_codes(2)
+    assert codes.tolist() == [[-1, -1], [1, -1], [-1, 1], [1, 1], [0, 0]]
+
+
+@pytest.fixture(scope="module")
+def conditioned_bank():
+    from capframe.config import load_config
+    from capframe.experiment import pretrain
+
+    cfg = load_config("configs/navigation-dqn.toml", overrides={
+        "learner.name": "dqn-conditioned", "learner.hidden": [16],
+        "learner.learning_starts": 100, "pretrain.episodes": 10})
+    return cfg, pretrain(cfg, workers=1)
+
+
+def test_the_conditioned_bank_answers_every_combination_from_one_network(conditioned_bank):
+    cfg, bank = conditioned_bank
+    assert isinstance(bank, ConditionedBank) and bank.tabular is None
+    assert bank.master.n_states == 5 * 504 and bank.master.steps == \
+        bank.meta["pretrain_env_steps"] > 0
+    states = [0, 17, 250, 503]
+    v = bank.values(states)
+    assert v.shape == (4, len(states), 9)
+    for c, pol in enumerate(bank.policies):
+        np.testing.assert_array_equal(v[c], pol.batch_action_values(states))
+        assert bank.greedy_action(c, 17) == pol.greedy_action(17)
+    # the views feed the network the combination's code
+    master_rows = bank.master.batch_action_values([3 * 504 + 17, 4 * 504 + 17])
+    np.testing.assert_array_equal(master_rows[0], bank.policies[3].action_values(17))
+    np.testing.assert_array_equal(master_rows[1], bank.random_policy.action_values(17))
+    assert not np.array_equal(v[0], v[3])  # the code changes the values
+    assert set(bank.meta["greedy_returns"]) == {"none", "fast", "open", "fast+open", "random"}
+
+
+def test_online_learning_starts_from_an_independent_copy(conditioned_bank):
+    _, bank = conditioned_bank
+    learner = bank.initial_policy("random")
+    before, steps = bank.values([0]), learner.steps
+    for _ in range(200):
+        learner.update(0, 1, 5.0, 1, False, False)
+    assert learner.steps == steps + 200 and steps == bank.master.steps
+    np.testing.assert_array_equal(bank.values([0]), before)
+    assert not np.array_equal(learner.action_values(0), bank.random_policy.action_values(0))
+
+
+def test_the_conditioned_bank_round_trip_and_refusals(conditioned_bank, tmp_path):
+    from capframe.experiment import load_bank
+
+    cfg, bank = conditioned_bank
+    path = tmp_path / "bank.safetensors"
+    bank.save(path)
+    back = load_bank(cfg, path)
+    assert isinstance(back, ConditionedBank)
+    np.testing.assert_array_equal(back.values(range(504)), bank.values(range(504)))
+    other = attrs.evolve(cfg, learner=attrs.evolve(
+        cfg.learner, params=attrs.evolve(cfg.learner.params, hidden=(8,))))
+    with pytest.raises(CheckpointError, match="learner_params: saved"):
+        load_bank(other, path)
+    arrays, meta = load_arrays(path)
+    save_arrays(tmp_path / "plain.safetensors", arrays, {k: v for k, v in meta.items()
+                                                         if k != "bank"})
+    with pytest.raises(CheckpointError, match="bank: saved None, expected 'conditioned'"):
+        load_bank(cfg, tmp_path / "plain.safetensors")
+
+
+def test_conditioned_master_needs_features_for_a_large_task():
+    class Big(ChainTask):
+        pass
+
+    with pytest.raises(ConfigError, match="needs state features"):
+        conditioned_master(SMALL, Big(n=5000))
+
+
+def test_safetensors_files_are_checked_like_npz(tmp_path):
+    path = tmp_path / "x.safetensors"
+    save_arrays(path, {"a": np.arange(6.0).reshape(2, 3)}, {"task": "t"})
+    arrays, meta = load_arrays(path, expected_meta={"task": "t"})
+    assert arrays["a"].tolist() == [[0, 1, 2], [3, 4, 5]] and meta == {"task": "t"}
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 1
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_arrays(path)
