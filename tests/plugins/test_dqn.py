@@ -12,19 +12,20 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from capframe.agent import PretrainParams, greedy_return, pretrain_policy  # noqa: E402
-from capframe.checkpoint import load_arrays, save_arrays  # noqa: E402
-from capframe.errors import CheckpointError, ConfigError  # noqa: E402
-from capframe.plugins import get_registry  # noqa: E402
-from capframe.testing import ChainTask  # noqa: E402
-from capframe_plugins.learners.dqn import (  # noqa: E402
+from capframe_plugins.learners.dqn import (
     DQN,
     ConditionedBank,
     DQNParams,
     condition_codes,
     conditioned_master,
 )
-from capframe_plugins.tasks.navigation import NavigationTask  # noqa: E402
+from capframe_plugins.tasks.navigation import NavigationTask
+
+from capframe.agent import PretrainParams, greedy_return, pretrain_policy
+from capframe.checkpoint import load_arrays, save_arrays
+from capframe.errors import CheckpointError, ConfigError
+from capframe.plugins import get_registry
+from capframe.testing import ChainTask
 
 LEFT, RIGHT = 0, 1
 GAMMA = 0.9
@@ -156,19 +157,19 @@ def test_a_masked_action_of_highest_value_is_never_bootstrapped_from():
     lr = _with_output_bias(make(params=p), [0.0, 10.0])
     for _ in range(40):
         lr.update(0, LEFT, 0.0, 1, False, False, next_enabled=[LEFT])
-    s, a, s2, m, r, disc = lr._batch()
+    _, _, s2, m, r, disc = lr._batch()
     assert torch.equal(lr._targets(s2, m, r, disc), torch.zeros(p.batch_size))
     # the same transitions without the mask bootstrap from the masked action's 10
     free = _with_output_bias(make(params=p), [0.0, 10.0])
     for _ in range(40):
         free.update(0, LEFT, 0.0, 1, False, False)
-    s, a, s2, m, r, disc = free._batch()
+    _s, _a, s2, m, r, disc = free._batch()
     np.testing.assert_allclose(free._targets(s2, m, r, disc).numpy(), GAMMA * 10.0, rtol=1e-6)
     # terminated: no bootstrap at all
     done = _with_output_bias(make(params=p), [0.0, 10.0])
     for _ in range(40):
         done.update(0, LEFT, 1.0, 1, True, False)
-    s, a, s2, m, r, disc = done._batch()
+    _, _, s2, m, r, disc = done._batch()
     assert torch.equal(done._targets(s2, m, r, disc), torch.ones(p.batch_size))
 
 
@@ -294,7 +295,7 @@ def conditioned_bank():
 
 
 def test_the_conditioned_bank_answers_every_combination_from_one_network(conditioned_bank):
-    cfg, bank = conditioned_bank
+    _, bank = conditioned_bank
     assert isinstance(bank, ConditionedBank) and bank.tabular is None
     assert bank.master.n_states == 5 * 504 and bank.master.steps == \
         bank.meta["pretrain_env_steps"] > 0
