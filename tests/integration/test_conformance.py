@@ -26,6 +26,8 @@ def test_every_task_passes_the_task_kit(name):
 
 @pytest.mark.parametrize("name", REG.names("learner"))
 def test_every_learner_passes_the_learner_kit(name):
+    if name.startswith("dqn"):
+        pytest.importorskip("torch")  # the optional dqn extra
     assert len(check_learner(REG.get("learner", name))) == 4
 
 

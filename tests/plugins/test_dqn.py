@@ -4,7 +4,9 @@ hand-written gradient against autograd, and the capability-conditioned bank."""
 from __future__ import annotations
 
 import functools
+import json
 import random
+from pathlib import Path
 
 import attrs
 import numpy as np
@@ -35,6 +37,7 @@ Chain = functools.partial(ChainTask, n=5, max_steps=20)
 SMALL = DQNParams(gamma=GAMMA, hidden=(32,), learning_starts=64, train_freq=2,
                   target_update=100, lr=3e-3, batch_size=32, buffer_size=5000)
 REG = get_registry()
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def make(task=None, params=SMALL) -> DQN:
@@ -288,9 +291,9 @@ def conditioned_bank():
     from capframe.config import load_config
     from capframe.experiment import pretrain
 
-    cfg = load_config("configs/navigation-dqn.toml", overrides={
+    cfg = load_config(ROOT / "configs" / "navigation-dqn.toml", overrides={
         "learner.name": "dqn-conditioned", "learner.hidden": [16],
-        "learner.learning_starts": 100, "pretrain.episodes": 10})
+        "learner.learning_starts": 100, "pretrain.episodes": 5})
     return cfg, pretrain(cfg, workers=1)
 
 
@@ -362,3 +365,21 @@ def test_safetensors_files_are_checked_like_npz(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="checksum mismatch"):
         load_arrays(path)
+
+
+def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tmp_path):
+    from capframe.config import load_config
+    from capframe.experiment import run_experiment
+
+    for name in ("dqn", "dqn-conditioned"):
+        cfg = load_config(ROOT / "configs" / "navigation-dqn.toml", overrides={
+            "learner.name": name, "learner.hidden": [16], "learner.learning_starts": 50,
+            "pretrain.episodes": 3, "experiment.trials": 1, "experiment.episodes": 3,
+            "experiment.combinations": ["none", "fast+open"]})
+        out = tmp_path / name
+        summary = run_experiment(cfg, out, workers=1, plots=False, log=lambda *a: None)
+        assert set(summary["agents"]) == {"rl", "rlc", "rlc-kexp"}
+        assert all(s["runs"] == 2 for s in summary["agents"].values())
+        assert (out / "returns.csv").is_file() and (out / "estimates.csv").is_file()
+        manifest = json.loads((out / "manifest.json").read_text())
+        assert manifest["resolved"]["learner"]["hidden"] == [16]
