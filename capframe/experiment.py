@@ -374,7 +374,8 @@ def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str)
     from capframe.plugins import get_registry
 
     versions = {}
-    for dist in ("capframe", "numpy", "gymnasium", "pluggy", "attrs", "matplotlib"):
+    for dist in ("capframe", "numpy", "gymnasium", "pluggy", "attrs", "matplotlib", "torch",
+                 "safetensors"):  # optional ones are None when not installed
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
