@@ -12,8 +12,10 @@ Shared parameters: gamma 0.95, Adam lr 1e-3, batch 32, one gradient step every 4
 buffer 50 000, learning starts after 500 transitions, hard target update every 500 env
 steps, Huber loss (delta 1), gradient norm clipped to 10, constant epsilon 0.1 (both take a
 greedy action in 90 % of steps), person ``fast+open``, torch on CPU with one thread.
-Repeats are interleaved so that drifts in machine load hit both alike; the ratio of medians
-is the result (never an absolute time: machines are shared and noisy).
+Both are timed in wall-clock and in this process's CPU time (``time.process_time``; both
+run single-threaded, so CPU time is their cost with the noise of other processes on a shared
+machine removed). Repeats are interleaved so that drifts in machine load hit both alike; the
+ratio of medians is the result (never an absolute time: machines are shared and noisy).
 
 Needs the ``bench`` extra: ``pip install -c constraints.txt -e '.[bench]'``.
 Run: ``python benchmarks/bench_dqn.py [--steps N] [--repeats R]``
@@ -67,9 +69,9 @@ def sb3(steps: int, seed: int) -> float:
                    exploration_initial_eps=EPS, exploration_final_eps=EPS,
                    max_grad_norm=p.max_grad_norm, policy_kwargs={"net_arch": list(p.hidden)},
                    device="cpu", seed=seed, verbose=0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps)
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / (time.process_time() - c0)
 
 
 class _Done(Exception):
@@ -100,13 +102,13 @@ def capframe_dqn(steps: int, seed: int) -> float:
     learner = DQN(task.n_discrete_states, 9, attrs.evolve(PARAMS, seed=seed),
                   task.state_features())
     counting = _Counting(task, steps)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         pretrain_policy(counting, learner, PretrainParams(epsilon_start=EPS, epsilon_end=EPS),
                         10**9, random.Random(seed))
     except _Done:
         pass
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / (time.process_time() - c0)
 
 
 def main() -> None:
@@ -115,19 +117,28 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    rows: dict[str, list[float]] = {"Stable-Baselines3 DQN": [], "capframe dqn": []}
+    runs = {"Stable-Baselines3 DQN": sb3, "capframe dqn": capframe_dqn}
+    rows: dict[str, list[tuple[float, float]]] = {name: [] for name in runs}
     for rep in range(args.repeats):  # interleaved
-        rows["Stable-Baselines3 DQN"].append(sb3(args.steps, rep))
-        rows["capframe dqn"].append(capframe_dqn(args.steps, rep))
-        print(f"repeat {rep}: " + ", ".join(f"{k} {v[-1]:,.0f} steps/s" for k, v in
-                                            rows.items()), flush=True)
-    base = float(np.median(rows["Stable-Baselines3 DQN"]))
+        for name, fn in runs.items():
+            rows[name].append(fn(args.steps, rep))
+        print(f"repeat {rep}: " + ", ".join(
+            f"{k} {v[-1][0]:,.0f} steps/s wall, {v[-1][1]:,.0f} per CPU-s"
+            for k, v in rows.items()), flush=True)
+    base = {kind: float(np.median([r[j] for r in rows["Stable-Baselines3 DQN"]]))
+            for j, kind in enumerate(("wall", "cpu"))}
     out = {}
     for name, v in rows.items():
-        med = float(np.median(v))
-        out[name] = {"steps_per_s": round(med), "ratio_to_sb3": round(med / base, 2),
-                     "repeats": [round(x) for x in v]}
-        print(f"{name:<24} {med:>10,.0f} steps/s   x{med / base:5.2f}")
+        med = {kind: float(np.median([r[j] for r in v]))
+               for j, kind in enumerate(("wall", "cpu"))}
+        out[name] = {"steps_per_s_wall": round(med["wall"]),
+                     "steps_per_cpu_s": round(med["cpu"]),
+                     "ratio_wall": round(med["wall"] / base["wall"], 2),
+                     "ratio_cpu": round(med["cpu"] / base["cpu"], 2),
+                     "repeats_wall": [round(r[0]) for r in v],
+                     "repeats_cpu": [round(r[1]) for r in v]}
+        print(f"{name:<24} {med['wall']:>8,.0f} steps/s wall (x{out[name]['ratio_wall']:.2f})"
+              f"  {med['cpu']:>8,.0f} steps per CPU-s (x{out[name]['ratio_cpu']:.2f})")
     print(json.dumps({"steps": args.steps, **out}))
 
 
