@@ -210,7 +210,8 @@ class DQN(Learner):
     ADAM_EPS = 1e-8
 
     def __init__(self, n_states: int, n_actions: int, params: DQNParams | None = None,
-                 features: np.ndarray | None = None, meta: dict[str, Any] | None = None):
+                 features: np.ndarray | None = None, meta: dict[str, Any] | None = None,
+                 block: int | None = None):
         torch = _torch()
         if n_states <= 0 or n_actions <= 0:
             raise ValueError(f"need n_states > 0 and n_actions > 0, got {n_states}, {n_actions}")
@@ -244,6 +245,10 @@ class DQN(Learner):
         self._glayers = self._views(self._grad)
         self._tlayers = self._views(self._theta_t)
         self._small = n_states <= TABLE_LIMIT
+        self._block = block or min(n_states, 512)
+        """Acting values are recomputed by blocks of this many states, when first asked
+        for after the weights changed (an episode of the conditioned network stays in the
+        block of one capability code)."""
         self._all_idx = torch.arange(n_states, device=dev) if self._small else None
         self._all = list(range(n_actions))
         self.steps = 0
@@ -305,13 +310,22 @@ class DQN(Learner):
         self._target_max = q.max(dim=2).values
 
     def _refresh(self) -> None:
-        """Acting values after the weights changed: every state at once (small tasks)."""
+        """After the weights changed: every cached acting value is stale."""
         if self._small:
-            self._qtab = self._forward(self._layers, self._all_idx).cpu().numpy()
+            if self._qtab is None:
+                self._qtab = np.empty((self.n_states, self.n_actions), dtype=np.float32)
+            self._stale = [True] * -(-self.n_states // self._block)
             self._rows = [None] * self.n_states
         else:
             self._rows = {}
         self._dirty = False
+
+    def _fill(self, b: int) -> None:
+        """Acting values of block ``b``: one forward pass (small tasks)."""
+        lo = b * self._block
+        hi = min(self.n_states, lo + self._block)
+        self._qtab[lo:hi] = self._forward(self._layers, self._all_idx[lo:hi]).cpu().numpy()
+        self._stale[b] = False
 
     def _row(self, s: int) -> list[float]:
         if self._dirty:
@@ -319,6 +333,9 @@ class DQN(Learner):
         row = self._rows[s] if self._small else self._rows.get(s)
         if row is None:
             if self._small:
+                b = s // self._block
+                if self._stale[b]:
+                    self._fill(b)
                 row = self._qtab[s].tolist()
             else:
                 idx = self._torch.tensor([s], device=self.device)
@@ -335,6 +352,9 @@ class DQN(Learner):
         if self._small:
             if self._dirty:
                 self._refresh()
+            for b in np.unique(idx // self._block).tolist():
+                if self._stale[b]:
+                    self._fill(b)
             return self._qtab[idx].astype(np.float64)
         t = self._torch.from_numpy(idx.astype(np.int64)).to(self.device)
         return self._forward(self._layers, t).cpu().numpy().astype(np.float64)
@@ -520,7 +540,8 @@ class DQN(Learner):
         self._dirty = True
 
     def copy(self) -> DQN:
-        new = DQN(self.n_states, self.n_actions, self.params, self.features, self.meta)
+        new = DQN(self.n_states, self.n_actions, self.params, self.features, self.meta,
+                  self._block if self._block < self.n_states else None)
         new.load_state_dict(self.state_dict())
         return new
 
@@ -595,7 +616,7 @@ def conditioned_master(params: DQNParams, task) -> DQN:
     feats = conditioned_features(params, task)
     meta = task_meta(task)
     meta["conditioned"] = True
-    return DQN(len(feats), task.action_space.n, params, feats, meta), n
+    return DQN(len(feats), task.action_space.n, params, feats, meta, block=n), n
 
 
 def view(master: DQN, slot: int, n: int) -> DQN:
