@@ -38,10 +38,10 @@ online: the paper's constant epsilon or ``epsilon_final``), so one schedule serv
 learner. The learner's :meth:`DQN.greedy_action` chooses only among enabled actions.
 
 **Per-step cost.** The navigation experiment takes ~10 M steps, so acting must not run the
-network per step. For tasks of at most ``TABLE_LIMIT`` states the learner keeps
-``Q(s, .)`` for *every* state in a cache, recomputed (one forward pass over the feature
-table) only when the weights changed and a value is asked for; a greedy choice is then a
-Python ``max`` over a cached row, like ``tabular-q``. The target network is likewise kept as
+network per step. For tasks of at most ``TABLE_LIMIT`` states the learner caches
+``Q(s, .)`` for every state, recomputed by blocks of states (one forward pass per block)
+only when the weights changed and a value of that block is asked for; a greedy choice is
+then a Python ``max`` over a cached row, like ``tabular-q``. The target network is likewise kept as
 a table of target values for every state, recomputed at each target sync, so a training
 step runs one forward and one backward pass (no target forward). Larger tasks evaluate the
 target network per batch and cache acting values per state until the weights change.
@@ -201,7 +201,9 @@ class DQN(Learner):
     the Huber loss by hand (three matrix products per layer) into a flat gradient tensor and
     takes one Adam step on the flat vectors: the same arithmetic as torch autograd plus
     ``torch.optim.Adam`` and ``clip_grad_norm_`` (a test checks them against each other),
-    in a tenth of the tensor operations, which for a network this small is what costs.
+    with far fewer tensor operations, which for a network this small is what costs: a
+    training step took a third of the CPU time of the autograd version (one side-by-side
+    measurement on the navigation network, 605 against 1849 microseconds).
     """
 
     observation_kind = "index"
