@@ -115,9 +115,10 @@ def _hidden(instance, attribute, value):
 
 @attrs.frozen
 class DQNParams:
-    """DQN parameters. Defaults: Stable-Baselines3's DQN where the paper gives nothing,
-    except a shorter buffer, start and target interval for tasks of a few hundred states,
-    and the paper's gamma (§VI-B)."""
+    """DQN parameters. The paper has no DQN; defaults are Stable-Baselines3's DQN (batch 32,
+    train_freq 4, MLP 64-64, Huber, clipping 10) except the paper's gamma (§VI-B) and, for
+    tasks of a few hundred states, lr 1e-3 (SB3: 1e-4), buffer 50 000 (1 M),
+    learning_starts 500 (100) and target_update 500 (10 000)."""
 
     gamma: float = attrs.field(default=0.95, validator=unit_interval)
     """Discount factor (paper Fig. 2b)."""
@@ -148,8 +149,8 @@ class DQNParams:
     """``cpu`` (default), ``cuda`` (an error if none is present) or ``auto`` (CUDA if
     present)."""
     threads: int = attrs.field(default=1, validator=non_negative)
-    """``torch.set_num_threads`` when the learner is built (1: one per worker process, the
-    fastest for small networks; 0: leave torch's setting alone)."""
+    """``torch.set_num_threads`` when the learner is built (a process-wide setting; 1: one
+    thread per worker process, so parallel workers do not contend; 0: leave it alone)."""
     unknown_fraction: float = attrs.field(default=0.2, validator=unit_interval)
     """``dqn-conditioned`` only: share of pre-training episodes in which the network is not
     told the person's combination (trains the random-capability policy); 0.2 gives each of
@@ -612,8 +613,8 @@ def conditioned_features(params: DQNParams, task) -> np.ndarray:
     return np.hstack([np.tile(feats, (slots, 1)), np.repeat(codes, n, axis=0)])
 
 
-def conditioned_master(params: DQNParams, task) -> DQN:
-    """The one network, over the augmented index ``slot * n + s``."""
+def conditioned_master(params: DQNParams, task) -> tuple[DQN, int]:
+    """The one network, over the augmented index ``slot * n + s``, and ``n``."""
     n = task.n_discrete_states
     feats = conditioned_features(params, task)
     meta = task_meta(task)
