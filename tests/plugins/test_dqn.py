@@ -383,3 +383,23 @@ def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tm
         assert (out / "returns.csv").is_file() and (out / "estimates.csv").is_file()
         manifest = json.loads((out / "manifest.json").read_text())
         assert manifest["resolved"]["learner"]["hidden"] == [16]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dqn", "dqn-conditioned"])
+def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_capabilities(
+        tmp_path, name):
+    """configs/navigation-dqn.toml (docs/readme/dqn.md): paper Fig. 2b's early ordering
+    RLC k-exp > RLC > RL, and every absent capability ends below d in every run."""
+    from capframe.config import load_config
+    from capframe.experiment import run_experiment
+
+    cfg = load_config(ROOT / "configs" / "navigation-dqn.toml",
+                      overrides={"learner.name": name})
+    summary = run_experiment(cfg, tmp_path / name, workers=2, plots=False,
+                             log=lambda *a: None)
+    early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
+    assert early["rlc-kexp"] > early["rlc"] > early["rl"], early
+    for agent in ("rlc", "rlc-kexp"):
+        right = summary["agents"][agent]["estimates"]["final_correct_by_capability"]
+        assert right["fast=0"] == right["open=0"] == 1.0, right
