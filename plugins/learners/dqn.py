@@ -41,9 +41,10 @@ learner. The learner's :meth:`DQN.greedy_action` chooses only among enabled acti
 network per step. For tasks of at most ``TABLE_LIMIT`` states the learner caches
 ``Q(s, .)`` for every state, recomputed by blocks of states (one forward pass per block)
 only when the weights changed and a value of that block is asked for; a greedy choice is
-then a Python ``max`` over a cached row, like ``tabular-q``. The target network is likewise kept as
-a table of target values for every state, recomputed at each target sync, so a training
-step runs one forward and one backward pass (no target forward). Larger tasks evaluate the
+then a Python ``max`` over a cached row, like ``tabular-q``. The target network is kept as
+a table, for every state and every distinct next-state mask, of the max of the target values
+over the mask's actions, recomputed at each target sync (and when a new mask appears), so a
+training step runs one forward and one backward pass (no target forward). Larger tasks evaluate the
 target network per batch and cache acting values per state until the weights change.
 Transitions go into preallocated numpy arrays (no per-step tensor allocation).
 
