@@ -62,7 +62,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
-    """Save ``arrays`` to ``path`` (``.npz``) and ``path + ".json"`` (manifest)."""
+    """Save ``arrays`` to ``path`` (``.npz``, or ``.safetensors`` by the suffix) and
+    ``path + ".json"`` (manifest)."""
     import io
 
     path = Path(path)
@@ -70,7 +71,12 @@ def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str,
         if np.asarray(v).dtype == object:
             raise CheckpointError(f"array {k!r} has dtype object, which cannot be saved safely")
     if _is_safetensors(path):
-        data = _safetensors().save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
+        try:  # np.require keeps 0-d arrays 0-d (ascontiguousarray would make them 1-d)
+            data = _safetensors().save({k: np.require(np.asarray(v), requirements="C")
+                                        for k, v in arrays.items()})
+        except Exception as exc:  # e.g. a dtype safetensors cannot store
+            raise CheckpointError(f"{path}: cannot save as safetensors: "
+                                  f"{type(exc).__name__}: {exc}") from exc
     else:
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})

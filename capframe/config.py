@@ -73,8 +73,7 @@ def _fusion_controls(table: Any, path: str, problems: list[str]) -> tuple[Any, b
     if not isinstance(table, Mapping):
         return table, True, 1.0
     rest = dict(table)
-    enabled = rest.pop("enabled", True)
-    weight = rest.pop("weight", 1.0)
+    enabled, weight = (rest.pop(key, default) for key, default in zip(FUSION_KEYS, (True, 1.0)))
     if not isinstance(enabled, bool):
         problems.append(f"{path}.enabled: expected true or false, got {enabled!r}")
         enabled = True
@@ -179,6 +178,13 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
         t, enabled, weight = _fusion_controls(t, f"evidence[{i}]", problems)
         c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
         if c is not None:
+            clash = [f.name for f in attrs.fields(c.spec.params) if f.name in FUSION_KEYS]
+            if clash:
+                problems.append(
+                    f"evidence[{i}].name: evidence source {c.name!r} ({c.spec.provider}) "
+                    f"declares parameter(s) {clash}, which every [[evidence]] table reserves "
+                    f"for the fusion controls ({', '.join(FUSION_KEYS)}); rename them")
+                continue
             evidence.append(attrs.evolve(c, enabled=enabled, weight=weight))
     if experiment is not None and not evidence and not ev_tables and \
             any(a != "rl" for a in experiment.agents):

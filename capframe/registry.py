@@ -66,6 +66,12 @@ class ComponentSpec:
         return self.factory(params, **kwargs)
 
 
+def _conflict_text(key: tuple[str, str], providers: list[str]) -> str:
+    kind, name = key
+    return (f"{kind} name {name!r} is claimed twice: by {' and by '.join(providers)}; "
+            "uninstall one of them or rename a component")
+
+
 class Registry:
     """Components by kind and name. Built by :func:`capframe.plugins.get_registry`."""
 
@@ -81,23 +87,21 @@ class Registry:
         naming both providers (``on_conflict="raise"``), or (``"defer"``, what discovery
         does) is recorded: the name then stays unusable, :meth:`get` raises that error, and
         runs that do not need it are not affected."""
+        if on_conflict not in ("raise", "defer"):
+            raise ValueError(f"on_conflict must be 'raise' or 'defer', got {on_conflict!r}")
         table = self._by_kind[spec.kind]
         if spec.name in table:
             other = table[spec.name]
             key = (spec.kind, spec.name)
-            providers = self.conflicts.setdefault(key, [other.provider])
-            providers.append(spec.provider)
-            error = PluginError(self.conflict_message(*key))
+            providers = self.conflicts.get(key, [other.provider]) + [spec.provider]
             if on_conflict == "raise":
-                del self.conflicts[key]
-                raise error
+                raise PluginError(_conflict_text(key, providers))
+            self.conflicts[key] = providers
             return
         table[spec.name] = spec
 
     def conflict_message(self, kind: str, name: str) -> str:
-        providers = self.conflicts[(kind, name)]
-        return (f"{kind} name {name!r} is claimed twice: by {' and by '.join(providers)}; "
-                "uninstall one of them or rename a component")
+        return _conflict_text((kind, name), self.conflicts[(kind, name)])
 
     def names(self, kind: str) -> list[str]:
         return sorted(self._by_kind[kind])
@@ -202,6 +206,8 @@ def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str
             f.validator(None, f, value)
         except (TypeError, ValueError) as exc:
             problems[f.name] = f"{path}.{f.name}: {exc}"
+        except Exception:  # noqa: BLE001 - a validator that reads other fields of the
+            pass  # instance cannot run alone; the constructor runs it (parse_attrs)
     return list(problems.values())
 
 

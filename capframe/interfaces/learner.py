@@ -40,13 +40,22 @@ class Learner(abc.ABC):
     def action_probabilities(self, observation, enabled: Sequence[int] | None = None,
                              temperature: float = 1.0) -> np.ndarray:
         """The Boltzmann policy ``pi(a | s) ~ exp(Q(s, a) / temperature)`` over the enabled
-        actions (0 for the others), computed stably (max subtracted): finite, positive on the
-        enabled actions and summing to one for any finite values. ``temperature`` > 0 is in
+        actions (0 for the others; ``enabled`` is a sequence of action indices, or ``None``
+        for all), computed stably (max subtracted): finite and summing to one for any finite
+        values, positive on every enabled action unless its value lies more than about
+        ``700 * temperature`` below the best (exp underflows). ``temperature`` > 0 is in
         reward units, as in the policy evidence source."""
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature!r}")
         q = np.asarray(self.action_values(observation), dtype=float)
-        idx = np.arange(len(q)) if enabled is None else np.asarray(list(enabled), dtype=np.intp)
+        if enabled is None:
+            idx = np.arange(len(q))
+        else:
+            idx = np.asarray(list(enabled))
+            if idx.dtype == bool:
+                raise ValueError("enabled must list action indices, not a boolean mask "
+                                 "(use np.flatnonzero(mask))")
+            idx = idx.astype(np.intp)
         if idx.size == 0:
             raise ValueError("no enabled action: a policy needs at least one")
         z = q[idx] / temperature

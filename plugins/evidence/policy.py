@@ -61,8 +61,6 @@ class PolicyEvidenceParams:
     greedy."""
     variant: str = attrs.field(default="paper", validator=one_of(VARIANTS))
     """``paper``, ``renormalised`` or ``masked-combination`` (see the module docstring)."""
-    weight: float = attrs.field(default=1.0, validator=positive)
-    """Tempering: the log-likelihood is multiplied by this."""
     min_state_visits: int = attrs.field(default=0, validator=non_negative)
     """Score a pair only where every pre-trained policy was updated at least this many
     times in that state (policies that record ``visits`` per discrete state, as tabular-q
@@ -151,7 +149,7 @@ class PolicyEvidence(EvidenceSource):
             table = self._table(None)
             if table is not None:  # the hot path: one gather and a sum
                 states = np.asarray(batch.observations, dtype=np.intp)
-                return p.weight * table[:, states, batch.actions].sum(axis=1)
+                return table[:, states, batch.actions].sum(axis=1)
         bank = self.context.bank
         n_comb = bank.space.n_combinations
         actions = batch.actions
@@ -191,7 +189,7 @@ class PolicyEvidence(EvidenceSource):
             if variant == "masked-combination":
                 picked = picked[combos & self._available(mask)]
             total += picked.sum(axis=1)
-        return self.params.weight * total
+        return total
 
 
 def _factory(params: PolicyEvidenceParams) -> PolicyEvidence:

@@ -119,6 +119,7 @@ import numpy as np
 
 import capframe
 from capframe.interfaces import Task
+from capframe.interfaces.task import params_with_overrides
 from capframe.registry import ComponentSpec
 from capframe.validators import positive, unit_interval
 
@@ -285,15 +286,8 @@ class ManipulationTask(Task):
 
     def __init__(self, capabilities=None, params: ManipulationParams | None = None,
                  render_mode: str | None = None, **kwargs):
-        if kwargs:
-            from capframe.registry import attrs_problems, parse_attrs
-
-            base = attrs.asdict(params or ManipulationParams())
-            problems = attrs_problems(ManipulationParams, kwargs, "ManipulationTask")
-            if problems:
-                raise capframe.ConfigError(problems)
-            params = parse_attrs(ManipulationParams, {**base, **kwargs}, "ManipulationTask")
-        self.params = params or ManipulationParams()
+        self.params = params_with_overrides(ManipulationParams, params, kwargs,
+                                            "ManipulationTask")
         super().__init__(capabilities)
         self.render_mode = render_mode
         self.observation_space = gym.spaces.MultiDiscrete([4] * N_SLOTS)

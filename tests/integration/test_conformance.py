@@ -139,3 +139,5 @@ def test_boltzmann_action_probabilities_of_known_values():
         q.action_probabilities(0, None, 0.0)
     with pytest.raises(ValueError, match="no enabled action"):
         q.action_probabilities(0, [])
+    with pytest.raises(ValueError, match="not a boolean mask"):
+        q.action_probabilities(0, [True, False, True])

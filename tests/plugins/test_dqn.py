@@ -403,3 +403,13 @@ def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_ca
     for agent in ("rlc", "rlc-kexp"):
         right = summary["agents"][agent]["estimates"]["final_correct_by_capability"]
         assert right["fast=0"] == right["open=0"] == 1.0, right
+
+
+def test_safetensors_keeps_zero_d_arrays_and_refuses_unsavable_dtypes(tmp_path):
+    pytest.importorskip("safetensors")
+    path = tmp_path / "x.safetensors"
+    save_arrays(path, {"step": np.array(7, dtype=np.int64), "w": np.ones((2, 2))}, {})
+    arrays, _ = load_arrays(path)
+    assert arrays["step"].shape == () and int(arrays["step"]) == 7
+    with pytest.raises(CheckpointError, match="cannot save as safetensors"):
+        save_arrays(tmp_path / "y.safetensors", {"s": np.array(["a", "b"])}, {})

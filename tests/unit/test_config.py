@@ -220,3 +220,23 @@ def test_type_and_range_errors_in_one_section_are_reported_together(tmp_path):
                in p for p in problems)
     assert any(p.startswith("task.door_open_p:") for p in problems), problems
     assert len(problems) == 4
+
+
+def test_a_validator_that_reads_another_field_is_left_to_the_constructor():
+    import attrs as _attrs
+
+    from capframe.registry import parse_attrs
+
+    @_attrs.frozen
+    class Range:
+        lo: float = 0.0
+        hi: float = _attrs.field(default=1.0)
+
+        @hi.validator
+        def _above_lo(self, attribute, value):
+            if value <= self.lo:
+                raise ValueError(f"hi must exceed lo ({self.lo}), got {value}")
+
+    assert parse_attrs(Range, {"lo": 0.5, "hi": 2.0}, "r") == Range(0.5, 2.0)
+    with pytest.raises(ConfigError, match=r"r: hi must exceed lo \(3.0\), got 2.0"):
+        parse_attrs(Range, {"lo": 3.0, "hi": 2.0}, "r")

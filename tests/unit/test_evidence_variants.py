@@ -166,9 +166,9 @@ def test_all_variants_agree_when_nothing_is_masked(bank_cls, likelihood):
     states, actions = [0, 1, 2, 1, 0, 2], [0, 1, 2, 0, 2, 1]
     masks = [ALL] * len(states)
     kw = dict(likelihood=likelihood, temperature=0.5, epsilon=0.1)
-    expected = by_hand(states, actions, masks, "paper", weight=0.7, **kw)
+    expected = by_hand(states, actions, masks, "paper", **kw)
     for variant in VARIANTS:
-        got = _source(_bank(bank_cls), variant=variant, weight=0.7, **kw).log_likelihood(
+        got = _source(_bank(bank_cls), variant=variant, **kw).log_likelihood(
             _batch(states, actions, masks))
         np.testing.assert_allclose(got, expected, rtol=1e-12)
     # the evidence is not trivially flat
@@ -221,16 +221,15 @@ def test_masked_combination_with_mixed_masks_by_hand(bank_cls, likelihood):
     states = [0, 1, 2, 1, 0, 2]
     actions = [1, 2, 0, 1, 0, 2]
     masks = [NO_OPEN, NO_FAST, ONLY_SLOW, ALL, NO_OPEN, NO_FAST]
-    src = _source(_bank(bank_cls), variant="masked-combination", likelihood=likelihood,
-                  weight=2.0)
+    src = _source(_bank(bank_cls), variant="masked-combination", likelihood=likelihood)
     got = src.log_likelihood(_batch(states, actions, masks))
     np.testing.assert_allclose(got, by_hand(states, actions, masks, "masked-combination",
-                                            weight=2.0, likelihood=likelihood), rtol=1e-12)
+                                            likelihood=likelihood), rtol=1e-12)
     # and the cache of per-mask tables does not leak between calls: a second, different
     # batch on the same source is still right
     got2 = src.log_likelihood(_batch(states[:3], actions[:3], masks[:3]))
     np.testing.assert_allclose(got2, by_hand(states[:3], actions[:3], masks[:3],
-                                             "masked-combination", weight=2.0,
+                                             "masked-combination",
                                              likelihood=likelihood), rtol=1e-12)
 
 

@@ -129,7 +129,33 @@ def test_enabled_and_weight_are_read_for_any_source():
     assert (policy.enabled, policy.weight) == (True, 0.25)
     assert (vision.enabled, vision.weight) == (False, 1.0)
     # the reserved keys never reach the source's own parameters
-    assert policy.params.weight == 1.0
+    assert not hasattr(policy.params, "weight") and not hasattr(policy.params, "enabled")
+
+
+def test_a_source_declaring_a_reserved_key_is_refused():
+    import attrs as _attrs
+
+    from capframe.plugins import build_registry
+    from capframe.registry import ComponentSpec
+
+    @_attrs.frozen
+    class Clashing:
+        weight: float = 1.0
+
+    import types
+
+    import capframe
+
+    mod = types.ModuleType("clash_plugin")
+    mod.capframe_register_evidence_sources = capframe.hookimpl(
+        lambda: [ComponentSpec(name="clash", kind="evidence", factory=lambda p: None,
+                               params=Clashing)])
+    mod.capframe_register_evidence_sources.__name__ = "capframe_register_evidence_sources"
+    reg = build_registry(extra_plugins=[mod])
+    with pytest.raises(ConfigError, match=r"declares parameter\(s\) \['weight'\], which "
+                                          r"every \[\[evidence\]\] table reserves"):
+        config_from_mapping({"task": {"name": "navigation"},
+                             "evidence": [{"name": "clash"}]}, registry=reg)
 
 
 def test_bad_fusion_controls_are_reported_with_their_path():

@@ -137,7 +137,7 @@ def test_policy_log_probs_broadcasts_over_batch_axes():
 
 @pytest.mark.parametrize("kwargs", [
     {"likelihood": "softmax"}, {"epsilon": 0.0}, {"epsilon": 1.0}, {"temperature": 0.0},
-    {"temperature": -1.0}, {"weight": 0.0},
+    {"temperature": -1.0}, {"min_state_visits": -1},
 ])
 def test_params_validation(kwargs):
     with pytest.raises(ValueError):
@@ -218,13 +218,31 @@ def test_eq4_equals_sum_of_log_pi_by_hand(bank_cls, likelihood):
                                _by_hand(likelihood, temperature=0.7, epsilon=0.1), rtol=1e-12)
 
 
-def test_eq4_weight_tempers_the_log_likelihood():
+def test_eq4_weight_tempers_the_log_likelihood_through_the_session():
+    from capframe.session import Session
+    from capframe_plugins.models.joint import JointCapabilityModel
+
     batch = EvidenceBatch.of(observations=STATES, actions=CHOSEN,
                           enabled=np.ones((5, 3), dtype=bool))
-    full = _source(_bank()).log_likelihood(batch)
-    half = _source(_bank(), weight=0.5).log_likelihood(batch)
-    np.testing.assert_allclose(half, 0.5 * full, rtol=1e-12)
+    bank = _bank()
+    full = _source(bank).log_likelihood(batch)
     np.testing.assert_allclose(full, _by_hand("boltzmann"), rtol=1e-12)
+    space = bank.space
+    req = np.zeros((3, space.k), dtype=bool)
+    sessions = []
+    for w in (1.0, 0.5):
+        s = Session(space, req, JointCapabilityModel(space, space.independent_log_prior(0.8)),
+                    [_source(bank)], batch_length=len(STATES), weights=[w],
+                    context=EvidenceContext(capability_space=space, n_actions=3, bank=bank,
+                                            requirements=req))
+        for st, a in zip(STATES, CHOSEN):
+            s.observe(st, a, False)
+        sessions.append(s)
+    prior = space.independent_log_prior(0.8)
+    for s, w in zip(sessions, (1.0, 0.5)):
+        want = prior + w * full
+        want = np.exp(want - want.max())
+        np.testing.assert_allclose(s.probabilities, want / want.sum(), rtol=1e-10)
 
 
 MIXED = [[True, True, True], [True, False, True], [True, True, False], [True, False, True],

@@ -194,3 +194,15 @@ def test_discovery_does_not_import_torch():
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("ok ")
     assert int(out.stdout.split()[1]) >= 4
+
+
+def test_a_deferred_conflict_stays_recorded_when_the_name_is_claimed_again():
+    reg = Registry()
+    reg.add(_spec(provider="dist-a"))
+    reg.add(_spec(provider="dist-b"), on_conflict="defer")
+    with pytest.raises(PluginError, match="dist-a and by dist-b and by dist-c"):
+        reg.add(_spec(provider="dist-c"))
+    with pytest.raises(PluginError, match="by dist-a and by dist-b;"):  # still unusable
+        reg.get("task", "thing")
+    with pytest.raises(ValueError, match="on_conflict must be 'raise' or 'defer'"):
+        reg.add(_spec(name="other", provider="x"), on_conflict="Defer")
