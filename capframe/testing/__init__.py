@@ -337,28 +337,53 @@ def check_capability_model(spec, seed: int = 0) -> list[str]:
 
 def check_evidence_source(spec, task_spec, bank, seed: int = 0) -> list[str]:
     """Check a registered evidence source on a task and bank: one finite (or -inf) value per
-    combination, deterministic, and a constant shift of its output leaves the posterior
-    unchanged."""
+    combination, deterministic (the same batch and the same seeded context give the same
+    values), and a constant shift of its output leaves the posterior unchanged. A source
+    that reads cues (``uses_extras``) is scored on a seeded rollout of a task that shows
+    them (``has_cues``)."""
     from capframe.interfaces import EvidenceBatch, EvidenceContext
     from capframe_plugins.models.joint import JointCapabilityModel
 
     done = []
     task = task_spec.factory(task_spec.params())
     src = spec.factory(spec.params())
-    src.bind(EvidenceContext(capability_space=task.capability_space,
-                             n_actions=task.action_space.n, bank=bank, task=task,
-                             requirements=task.requirement_matrix))
+    n_actions = task.action_space.n
+
+    def bind():  # a fresh, seeded context: "deterministic" means same batch, same seed
+        src.bind(EvidenceContext(capability_space=task.capability_space, n_actions=n_actions,
+                                 bank=bank, task=task, requirements=task.requirement_matrix,
+                                 rng=np.random.default_rng(seed)))
+
+    bind()
     rng = np.random.default_rng(seed)
-    states = rng.integers(task.n_discrete_states, size=10).tolist()
-    actions = rng.integers(task.action_space.n, size=10)
-    batch = EvidenceBatch.of(states, actions, np.ones((10, task.action_space.n), bool))
+    enabled = np.ones((10, n_actions), bool)
+    seen = ""
+    if getattr(src, "uses_extras", False) and getattr(task, "has_cues", False):
+        # a source that reads cues is scored on what a detector saw in a seeded rollout
+        states, actions, extras = [], [], []
+        s = task.reset_index(seed=seed)
+        while len(states) < 10:
+            a = int(rng.integers(n_actions))
+            s2, _, te, tr = task.step_index(a)
+            states.append(s)
+            actions.append(a)
+            extras.append(task.cues())
+            s = task.reset_index() if te or tr else s2
+        batch = EvidenceBatch.of(states, actions, enabled, extras=extras)
+        seen = " (on a seeded rollout with the task's cues)"
+    else:
+        states = rng.integers(task.n_discrete_states, size=10).tolist()
+        actions = rng.integers(n_actions, size=10)
+        batch = EvidenceBatch.of(states, actions, enabled)
     ll = np.asarray(src.log_likelihood(batch), dtype=float)
     n = task.capability_space.n_combinations
     _require(ll.shape == (n,), f"log-likelihood shape {ll.shape}, expected ({n},)")
     _require(not np.isnan(ll).any() and not (ll == np.inf).any(), f"NaN or +inf in {ll}")
-    done.append("one finite value (or -inf) per combination")
+    done.append("one finite value (or -inf) per combination" + seen)
+    bind()
     again = np.asarray(src.log_likelihood(batch), dtype=float)
-    _require(np.array_equal(ll, again), "the same batch scored twice gave different values")
+    _require(np.array_equal(ll, again),
+             "the same batch scored twice with the same seeded context gave different values")
     done.append("deterministic")
     space = task.capability_space
     a = JointCapabilityModel(space, space.independent_log_prior(0.8))

@@ -420,6 +420,27 @@ def test_vision_passes_the_evidence_kit():
     report = check_evidence_source(reg.get("evidence", "vision"), reg.get("task", "navigation"),
                                    pretrain(cfg, workers=1))
     assert len(report) == 3
+    assert "with the task's cues" in report[0]  # scored on what a detector saw
+
+
+def test_the_evidence_kit_catches_a_cue_source_that_is_not_seeded():
+    import attrs as _attrs
+
+    from capframe.experiment import pretrain
+    from capframe.plugins import get_registry
+    from capframe.testing import check_evidence_source
+    from capframe_plugins.evidence.vision import VisionEvidence
+
+    class Unseeded(VisionEvidence):  # draws its detector noise from a fresh generator
+        def bind(self, context):
+            super().bind(_attrs.evolve(context, rng=np.random.default_rng()))
+
+    reg = get_registry()
+    cfg = config_from_mapping({"task": {"name": "navigation"}, "pretrain": {"episodes": 20}},
+                              reg)
+    spec = _attrs.evolve(reg.get("evidence", "vision"), factory=lambda p: Unseeded(p))
+    with pytest.raises(AssertionError, match="same seeded context gave different values"):
+        check_evidence_source(spec, reg.get("task", "navigation"), pretrain(cfg, workers=1))
 
 
 def test_frame_by_frame_add_evidence_equals_the_batch():
