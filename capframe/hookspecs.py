@@ -28,7 +28,9 @@ def capframe_register_tasks():
 
     ``factory(params, capabilities=None)`` must return a :class:`capframe.interfaces.Task`;
     ``params`` is an instance of the spec's ``params`` attrs class. ``gym_id`` (optional)
-    is the gymnasium id the task is also registered under.
+    is the gymnasium id the task is also registered under: discovery registers it with
+    gymnasium (``gymnasium.make(gym_id, capabilities=..., **params)``, the keyword parameters
+    validated like a config table) unless gymnasium already knows the id.
     """
 
 

@@ -134,10 +134,31 @@ def build_registry(extra_plugins=()) -> Registry:
                         f"ComponentSpec(kind={kind!r}, ...)")
                 registry.add(_with_provider(spec, provider),
                              on_conflict="raise" if strict else "defer")
+    _register_gym_ids(registry)
     for kind, name in registry.conflicts:
         warnings.warn(registry.conflict_message(kind, name) + "; runs that use it will fail",
                       PluginConflictWarning, stacklevel=2)
     return registry
+
+
+def _register_gym_ids(registry: Registry) -> None:
+    """Register the ``gym_id`` of every task not yet known to gymnasium (a third party's),
+    so that ``gymnasium.make(gym_id, capabilities=..., **params)`` builds it."""
+    import functools
+
+    import gymnasium
+
+    for spec in registry.all("task"):
+        if spec.gym_id and spec.gym_id not in gymnasium.registry:
+            gymnasium.register(id=spec.gym_id, entry_point=functools.partial(_make_task, spec),
+                               max_episode_steps=None)
+
+
+def _make_task(spec: ComponentSpec, capabilities=None, **params):
+    """``gymnasium.make`` entry point of a registered task: keyword parameters are validated
+    like the task's config table."""
+    return spec.factory(spec.parse_params(params, spec.gym_id or spec.name),
+                        capabilities=capabilities)
 
 
 def _with_provider(spec: ComponentSpec, provider: str) -> ComponentSpec:

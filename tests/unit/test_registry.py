@@ -206,3 +206,38 @@ def test_a_deferred_conflict_stays_recorded_when_the_name_is_claimed_again():
         reg.get("task", "thing")
     with pytest.raises(ValueError, match="on_conflict must be 'raise' or 'defer'"):
         reg.add(_spec(name="other", provider="x"), on_conflict="Defer")
+
+
+def test_every_builtin_gym_id_makes_its_task():
+    import gymnasium as gym
+
+    from capframe import _GYMNASIUM_IDS
+
+    reg = build_registry()
+    builtin = {s.gym_id: s for s in reg.all("task") if s.provider.startswith("capframe ")}
+    assert set(builtin) == set(_GYMNASIUM_IDS)
+    for gym_id, spec in builtin.items():
+        env = gym.make(gym_id)
+        assert type(env.unwrapped) is type(spec.factory(spec.params()))
+
+
+def test_a_third_party_task_gets_its_gym_id_registered():
+    import gymnasium as gym
+
+    from capframe.testing import ChainTask
+
+    @attrs.frozen
+    class ChainParams:
+        n: int = 6
+
+    def factory(params, capabilities=None):
+        return ChainTask(capabilities=capabilities, n=params.n)
+
+    plugin = _plugin_module("chain_plugin", capframe_register_tasks=[ComponentSpec(
+        name="their-chain", kind="task", factory=factory, params=ChainParams,
+        gym_id="theirs/Chain-v0")])
+    build_registry(extra_plugins=[plugin])
+    env = gym.make("theirs/Chain-v0", capabilities="help", n=4)
+    assert env.unwrapped.n == 4 and env.unwrapped.person_has("help")
+    with pytest.raises(ConfigError, match="theirs/Chain-v0.m: unknown key; valid keys: n"):
+        gym.make("theirs/Chain-v0", m=4)
