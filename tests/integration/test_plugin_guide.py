@@ -97,3 +97,130 @@ def test_guide_evidence_source_passes_the_kit_and_reads_the_cues(guide_module, g
     # each ring the person answers (or ignores) moves `hear` their way
     assert sum(d for c, d in turns if c == "hear") > 0
     assert sum(d for c, d in turns if c == "none") < 0
+
+
+def _guide_toml(head: str) -> str:
+    """The guide's ```toml block whose first line is ``head``."""
+    blocks = re.findall(r"```toml\n(.*?)```", GUIDE.read_text(), re.DOTALL)
+    found = [b for b in blocks if b.splitlines()[0].strip() == head]
+    assert len(found) == 1, f"expected one toml block headed {head!r}, found {len(found)}"
+    return found[0]
+
+
+def _documented_keys(block: str) -> dict[str, dict[str, str]]:
+    """``section -> key -> comment`` of a TOML block ("" for the top level; the comment of
+    a key includes its continuation lines)."""
+    out: dict[str, dict[str, str]] = {"": {}}
+    section, last = "", None
+    for line in block.splitlines()[1:]:
+        head = re.match(r"\[\[?(\w+)\]\]?", line)
+        key = re.match(r"(\w+) = [^#]*(?:#(.*))?$", line)
+        if head:
+            section, last = head.group(1), None
+            out.setdefault(section, {})
+        elif key:
+            last = key.group(1)
+            out[section][last] = key.group(2) or ""
+        elif line.strip().startswith("#") and last is not None:
+            out[section][last] += line
+    return out
+
+
+def test_guide_run_config_lists_every_key_and_loads(guide_module):
+    """Section 3's config: every key of every section (so "complete" stays true when a
+    field is added), each at its default unless its comment names the default, and it
+    loads."""
+    import tomllib
+
+    import attrs
+
+    from capframe.agent import AgentParams, PretrainParams
+    from capframe.config import FUSION_KEYS, ExperimentParams
+
+    block = _guide_toml("# doorbell.toml")
+    data = tomllib.loads(block)
+    reg = build_registry(extra_plugins=[guide_module])
+    cfg = config_from_mapping(data, registry=reg)
+    assert (cfg.task.name, cfg.learner.name, cfg.capability_model.name) == \
+        ("doorbell", "tabular-q", "joint")
+    assert [c.name for c in cfg.evidence] == ["policy"]
+    comments = _documented_keys(block)
+    sections = {"experiment": (ExperimentParams, cfg.experiment),
+                "agent": (AgentParams, cfg.agent), "pretrain": (PretrainParams, cfg.pretrain),
+                "task": (cfg.task.spec.params, cfg.task.params),
+                "learner": (cfg.learner.spec.params, cfg.learner.params),
+                "capability_model": (cfg.capability_model.spec.params,
+                                     cfg.capability_model.params),
+                "evidence": (cfg.evidence[0].spec.params, cfg.evidence[0].params)}
+    for section, (cls, loaded) in sections.items():
+        fields = {f.name for f in attrs.fields(cls)}
+        keys = set(comments[section]) - {"name"}
+        if section == "evidence":
+            fields |= set(FUSION_KEYS)
+        assert keys == fields, f"[{section}]: missing {fields - keys}, unknown {keys - fields}"
+        defaults = cls()
+        for key, comment in comments[section].items():
+            if key in ("name", *FUSION_KEYS) or "(default" in comment:
+                continue
+            assert getattr(loaded, key) == getattr(defaults, key), \
+                f"[{section}] {key}: the guide says default, but {getattr(defaults, key)!r} is"
+    assert set(comments[""]) == {"seed"}
+    # the keys whose comment names another default do differ from it
+    assert cfg.experiment.episodes == 200 and ExperimentParams().episodes == 1000
+    assert cfg.experiment.early_episodes < cfg.experiment.episodes
+
+
+def test_guide_run_config_runs_as_the_guide_says(guide_module, tmp_path, monkeypatch):
+    """Section 3's config as written (about 2 s): all three agents run, ``rl`` without an
+    estimate; the rlc agents end right about every person (absent<d and present>=d 1.00) and
+    earn more than ``rl`` over all episodes, as the guide's printed summary shows."""
+    import tomllib
+
+    from capframe import plugins
+
+    reg = build_registry(extra_plugins=[guide_module])
+    monkeypatch.setattr(plugins, "_cached", reg)
+    cfg = config_from_mapping(tomllib.loads(_guide_toml("# doorbell.toml")), registry=reg)
+    summary = run_experiment(cfg, tmp_path / "out", workers=1, plots=False,
+                             log=lambda m: None)
+    agents = summary["agents"]
+    assert list(agents) == ["rl", "rlc", "rlc-kexp"]
+    assert "estimates" not in agents["rl"]
+    for agent in ("rlc", "rlc-kexp"):
+        est = agents[agent]["estimates"]
+        assert (est["final_correct_absent"], est["final_correct_present"]) == (1.0, 1.0)
+        ours, ci = agents[agent]["all_mean"]
+        theirs, ci_rl = agents["rl"]["all_mean"]
+        assert ours - ci > theirs + ci_rl  # 95% intervals apart
+    assert (tmp_path / "out" / "bank.npz").is_file()
+    rows = (tmp_path / "out" / "returns.csv").read_text().splitlines()
+    assert len(rows) - 1 == 3 * 30 * 2 * 200  # agents x trials x persons x episodes
+
+
+def test_guide_task_contract(guide_module):
+    """Section 1's contract as the guide states it: the forms of ``capabilities``, and
+    ``_begin_episode`` returning the task's own generator."""
+    import random
+
+    params = guide_module.DoorbellParams()
+    for spec in ("hear", 1, ["hear"], [True]):
+        task = guide_module.make_doorbell(params, capabilities=spec)
+        task.reset_index(seed=0)
+        assert task.combination == 1 and task.person_has("hear")
+    task = guide_module.make_doorbell(params)  # None: a random person every episode
+    rng = task._begin_episode(5)
+    assert rng is task._rng and isinstance(rng, random.Random)
+    persons = set()
+    for _ in range(40):
+        task.reset_index()
+        persons.add(task.combination)
+    assert persons == {0, 1}
+    # the terminal state is an index of its own, inside n_discrete_states
+    task = guide_module.make_doorbell(params, capabilities="hear")
+    task.reset_index(seed=1)
+    while True:
+        s, _, terminated, truncated = task.step_index(0)
+        assert 0 <= s < task.n_discrete_states
+        if terminated or truncated:
+            break
+    assert terminated and s == 1
