@@ -280,6 +280,11 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         raise ConfigError(f"{out} already holds a run; pass --resume to finish it or choose "
                           "another --out")
 
+    ex = cfg.experiment
+    if ex.early_episodes >= ex.episodes:
+        log(f"note: experiment.early_episodes = {ex.early_episodes} is not below "
+            f"experiment.episodes = {ex.episodes}: the \"early\" return covers every episode")
+
     # -- the policy bank ---------------------------------------------------------------
     t0 = time.perf_counter()
     bank_file = Path(bank_path or cfg.pretrain.bank or out / "bank.npz")

@@ -339,3 +339,14 @@ def test_a_bank_for_other_learner_parameters_is_refused(tmp_path):
         load_bank(other, bank)
     assert "learner_params: saved {'alpha': 0.1, 'gamma': 0.95" in str(exc.value)
     assert "expected {'alpha': 0.1, 'gamma': 0.99" in str(exc.value)
+
+
+def test_early_episodes_covering_every_episode_is_noted(tmp_path):
+    config = write_config(tmp_path)
+    for early, noted in ((EPISODES, True), (EPISODES - 1, False)):
+        cfg = load_config(config, overrides={"experiment.early_episodes": early})
+        logs: list[str] = []
+        run_experiment(cfg, tmp_path / f"out{early}", plots=False, log=logs.append)
+        note = (f"early_episodes = {early} is not below experiment.episodes = {EPISODES}: "
+                'the "early" return covers every episode')
+        assert any(note in line for line in logs) == noted, logs
