@@ -235,8 +235,8 @@ def test_eq4_weight_tempers_the_log_likelihood_through_the_session():
                     [_source(bank)], batch_length=len(STATES), weights=[w],
                     context=EvidenceContext(capability_space=space, n_actions=3, bank=bank,
                                             requirements=req))
-        for st, a in zip(STATES, CHOSEN):
-            s.observe(st, a, False)
+        for state, a in zip(STATES, CHOSEN):
+            s.observe(state, a, False)
         sessions.append(s)
     prior = space.independent_log_prior(0.8)
     for s, w in zip(sessions, (1.0, 0.5)):
