@@ -21,7 +21,8 @@ source unchanged and gives every task with a state index DQN for free.
 **Update** (Mnih et al. 2015, with the choices of Stable-Baselines3's DQN where the paper
 is silent, so that the benchmark compares like with like)::
 
-    every train_freq env steps, once the buffer holds learning_starts transitions:
+    every train_freq env steps, once the buffer holds learning_starts transitions
+    (loaded_learning_starts for a network loaded from a checkpoint or copied):
         sample batch_size transitions uniformly from the replay buffer (with replacement)
         y = r                                                    if terminated
           = r + gamma * max_{a' in next mask} Q_target(s', a')   otherwise (also truncated)
@@ -51,9 +52,13 @@ Transitions go into preallocated numpy arrays (no per-step tensor allocation).
 **Checkpoints.** :meth:`DQN.state_dict` holds the online and target weights (float32), the
 env steps taken and the updates per state (``visits``, as ``tabular-q``, for the policy
 evidence's ``min_state_visits``). The Adam moments and the replay buffer are not saved: a
-checkpoint is a policy, and loading one starts a fresh optimiser and an empty buffer (so
-online learning from a pre-trained bank waits ``learning_starts`` steps before its first
-gradient step). :meth:`DQN.save` writes ``.safetensors`` or ``.npz`` by suffix, beside a JSON
+checkpoint is a policy, and loading one starts a fresh optimiser and an empty buffer; a
+loaded (or copied) network takes its first gradient step once the buffer holds
+``loaded_learning_starts`` transitions (default one batch), not ``learning_starts``: online
+learning from a pre-trained bank adapts to the person from the first episodes, as tabular
+Q-learning does (waiting 500 steps left the random-capability policy frozen for the first
+~30 evidence batches of the navigation experiment and lost present ``fast``, see
+docs/results/dqn.md). :meth:`DQN.save` writes ``.safetensors`` or ``.npz`` by suffix, beside a JSON
 manifest with the task, spaces, capability and action names, parameters, a checksum of the
 feature table and the SHA-256 of the file; loading into another task or shapes fails with
 saved against expected.
@@ -132,8 +137,12 @@ class DQNParams:
     buffer_size: int = attrs.field(default=50_000, validator=at_least_one)
     """Replay buffer capacity (oldest transitions are overwritten)."""
     learning_starts: int = attrs.field(default=500, validator=non_negative)
-    """Transitions in the buffer before the first gradient step (also after loading a
-    checkpoint, whose buffer starts empty)."""
+    """Transitions in the buffer before the first gradient step of a fresh network."""
+    loaded_learning_starts: int = attrs.field(default=32, validator=non_negative)
+    """The same for a network loaded from a checkpoint or copied (online learning starts
+    from a copy of a pre-trained policy, with an empty buffer): its values are a policy
+    already, so it learns once one batch is there (32) instead of staying frozen for
+    ``learning_starts`` steps; measured on navigation in docs/results/dqn.md."""
     train_freq: int = attrs.field(default=4, validator=at_least_one)
     """Env steps per gradient step."""
     target_update: int = attrs.field(default=500, validator=at_least_one)
@@ -259,6 +268,7 @@ class DQN(Learner):
         """Env steps (transitions) seen by :meth:`update`."""
         self.visits: list[int] = [0] * n_states
         """Updates made in each state (saved with the weights)."""
+        self._starts = p.learning_starts
         self._reset_optimiser()
         self._reset_buffer()
         self._sync_target()
@@ -428,7 +438,7 @@ class DQN(Learner):
         self.visits[observation] += 1
         self.steps = n = self.steps + 1
         p = self.params
-        if n % p.train_freq == 0 and self._size >= p.learning_starts:
+        if n % p.train_freq == 0 and self._size >= self._starts:
             self._train_step()
         if n % p.target_update == 0:
             self._sync_target()
@@ -541,6 +551,7 @@ class DQN(Learner):
         self.visits = [0] * self.n_states if visits is None else [int(v) for v in visits]
         self._reset_optimiser()
         self._reset_buffer()
+        self._starts = self.params.loaded_learning_starts
         self._dirty = True
 
     def copy(self) -> DQN:

@@ -316,6 +316,32 @@ def test_the_conditioned_bank_answers_every_combination_from_one_network(conditi
     assert set(bank.meta["greedy_returns"]) == {"none", "fast", "open", "fast+open", "random"}
 
 
+def test_a_loaded_network_learns_after_loaded_learning_starts_a_fresh_one_after_learning_starts():
+    # SMALL: learning_starts 64, train_freq 2; a loaded or copied network (the online copy of a
+    # pre-trained policy) waits only loaded_learning_starts transitions
+    p = attrs.evolve(SMALL, loaded_learning_starts=8)
+    fresh = make(params=p)
+    for lr in (fresh.copy(), _loaded(fresh, p)):
+        before = lr.state_dict()["layer0.weight"].copy()
+        for _ in range(7):
+            lr.update(0, LEFT, 1.0, 1, False, False)
+        np.testing.assert_array_equal(lr.state_dict()["layer0.weight"], before)
+        lr.update(0, LEFT, 1.0, 1, False, False)  # 8 transitions, an even step: trains
+        assert not np.array_equal(lr.state_dict()["layer0.weight"], before)
+    before = fresh.state_dict()["layer0.weight"].copy()
+    for _ in range(63):
+        fresh.update(0, LEFT, 1.0, 1, False, False)
+    np.testing.assert_array_equal(fresh.state_dict()["layer0.weight"], before)
+    fresh.update(0, LEFT, 1.0, 1, False, False)
+    assert not np.array_equal(fresh.state_dict()["layer0.weight"], before)
+
+
+def _loaded(source: DQN, params) -> DQN:
+    lr = make(params=params)
+    lr.load_state_dict(source.state_dict())
+    return lr
+
+
 def test_online_learning_starts_from_an_independent_copy(conditioned_bank):
     _, bank = conditioned_bank
     learner = bank.initial_policy("random")
@@ -389,7 +415,7 @@ def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tm
 @pytest.mark.parametrize("name", ["dqn", "dqn-conditioned"])
 def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_capabilities(
         tmp_path, name):
-    """configs/navigation-dqn.toml (docs/readme/dqn.md): paper Fig. 2b's early ordering
+    """configs/navigation-dqn.toml (docs/results/dqn.md): paper Fig. 2b's early ordering
     RLC k-exp > RLC > RL, and every absent capability ends below d in every run."""
     from capframe.config import load_config
     from capframe.experiment import run_experiment
