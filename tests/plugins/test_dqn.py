@@ -416,7 +416,9 @@ def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tm
 def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_capabilities(
         tmp_path, name):
     """configs/navigation-dqn.toml (docs/results/dqn.md): paper Fig. 2b's early ordering
-    RLC k-exp > RLC > RL, and every absent capability ends below d in every run."""
+    RLC k-exp > RLC > RL, every absent capability ends below d in every run, and rlc keeps
+    present ``fast`` in at least 9 of 10 runs, as tabular Q-learning does (measured: all 10
+    with both learners; 5 of 10 for ``dqn`` when the online copy waited 500 transitions)."""
     from capframe.config import load_config
     from capframe.experiment import run_experiment
 
@@ -429,3 +431,5 @@ def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_ca
     for agent in ("rlc", "rlc-kexp"):
         right = summary["agents"][agent]["estimates"]["final_correct_by_capability"]
         assert right["fast=0"] == right["open=0"] == 1.0, right
+    rlc = summary["agents"]["rlc"]["estimates"]["final_correct_by_capability"]
+    assert rlc["fast=1"] >= 0.9, rlc
