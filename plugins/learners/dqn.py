@@ -124,7 +124,8 @@ class DQNParams:
     """DQN parameters. The paper has no DQN; defaults are Stable-Baselines3's DQN (batch 32,
     train_freq 4, MLP 64-64, Huber, clipping 10) except the paper's gamma (§VI-B) and, for
     tasks of a few hundred states, lr 1e-3 (SB3: 1e-4), buffer 50 000 (1 M),
-    learning_starts 500 (100) and target_update 500 (10 000)."""
+    learning_starts 500 (100) and target_update 500 (10 000); loaded_learning_starts (32,
+    one batch) is capframe's own (see its field)."""
 
     gamma: float = attrs.field(default=0.95, validator=unit_interval)
     """Discount factor (paper Fig. 2b)."""
