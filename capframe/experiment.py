@@ -280,10 +280,10 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         raise ConfigError(f"{out} already holds a run; pass --resume to finish it or choose "
                           "another --out")
 
-    ex = cfg.experiment
-    if ex.early_episodes >= ex.episodes:
-        log(f"note: experiment.early_episodes = {ex.early_episodes} is not below "
-            f"experiment.episodes = {ex.episodes}: the \"early\" return covers every episode")
+    early, episodes = cfg.experiment.early_episodes, cfg.experiment.episodes
+    if early >= episodes:
+        log(f"note: experiment.early_episodes = {early} is not below "
+            f"experiment.episodes = {episodes}: the \"early\" return covers every episode")
 
     # -- the policy bank ---------------------------------------------------------------
     t0 = time.perf_counter()
