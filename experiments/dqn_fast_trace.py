@@ -4,14 +4,20 @@ present ``fast``").
 Runs the rlc agents of one config with the persons who have ``--capability`` (``fast`` on
 navigation), on a loaded bank, exactly as ``capframe run`` does (:func:`run_job`, same
 seeds), and records for every evidence batch the policy source's ``L[c]``, each pair's
-``log pi*(a | s, c)`` and whether the online learner had taken a gradient step yet. Options
+``log pi*(a | s, c)``, whether the online learner had taken a gradient step yet and how many
+advice steps (``rlc-kexp``) had been taken; per run, the env steps, the advice steps and
+the transitions the online learner was given (the growth of its ``steps``, where it has
+one). Options
 change only the online learner:
 
 * ``--frozen``: the learner never updates (its pre-trained values act all run);
 * ``--init-config C --init-bank B``: online learning starts from bank ``B``'s
   random-capability policy instead (scored, advised and masked by the main bank as usual);
 * ``--online '{"lr": 1e-4}'``: the online copy is rebuilt with these learner parameters
-  (the bank's check on the learner's parameters is left as it is).
+  (the bank's check on the learner's parameters is left as it is);
+* ``--advice-unlearned``: ``rlc-kexp``'s advice steps (the bank's greedy action for the
+  current estimate) are taken but not given to the online learner's ``update``; every other
+  transition is, so the learner's replay buffer holds no advice.
 
 Printed per agent: runs that keep the capability, the batch where it first fell below d,
 batches before the first gradient step, and ``dL = L[with] - L[without]`` (each person's
@@ -36,7 +42,7 @@ from capframe.experiment import load_bank, run_job
 
 
 def trace(cfg, bank, capability: str, trials: int, *, frozen=False, init_bank=None,
-          online=None) -> list[dict]:
+          online=None, advice_unlearned=False) -> list[dict]:
     from capframe_plugins.evidence import policy as pol
 
     space = bank.space
@@ -51,10 +57,26 @@ def trace(cfg, bank, capability: str, trials: int, *, frozen=False, init_bank=No
                            lr.features, lr.meta)
             new.load_state_dict(lr.state_dict())
             lr = new
-        if frozen:
-            lr.update = lambda *args, **kwargs: None
-        current.update(learner=lr, batches=[])
+        learn = (lambda *args, **kwargs: None) if frozen else lr.update
+
+        def update(*args, **kwargs):
+            current["steps"] += 1
+            if current["pending_advice"]:
+                current["pending_advice"] = False
+                if advice_unlearned:
+                    return None
+            return learn(*args, **kwargs)
+
+        lr.update = update
+        current.update(learner=lr, batches=[], advice=0, pending_advice=False, steps=0,
+                       steps0=getattr(lr, "steps", None))
         return lr
+
+    def greedy_action(estimate, observation, enabled=None):
+        # called by run_online only for an advice step, just before that step's update
+        current["advice"] += 1
+        current["pending_advice"] = True
+        return type(bank).greedy_action(bank, estimate, observation, enabled)
 
     original = pol.PolicyEvidence.log_likelihood
 
@@ -66,11 +88,12 @@ def trace(cfg, bank, capability: str, trials: int, *, frozen=False, init_bank=No
         current["batches"].append({
             "L": ll.tolist(), "obs": obs.tolist(), "actions": batch.actions.tolist(),
             "log_pi": lp[:, np.arange(len(obs)), batch.actions].tolist(),
-            "trained": getattr(lr, "_adam_t", 1) > 0,
+            "trained": getattr(lr, "_adam_t", 1) > 0, "advice": current["advice"],
             "enabled": batch.enabled.any(axis=0).tolist()})
         return ll
 
     bank.initial_policy = initial_policy
+    bank.greedy_action = greedy_action
     pol.PolicyEvidence.log_likelihood = log_likelihood
     out = []
     try:
@@ -83,10 +106,13 @@ def trace(cfg, bank, capability: str, trials: int, *, frozen=False, init_bank=No
                                                                      agents=(agent,)))
                     _returns, est = run_job(one, bank, trial, combo)[agent]
                     out.append({"combination": combo, "trial": trial, "agent": agent,
-                                "estimates": est, "batches": current["batches"]})
+                                "estimates": est, "batches": current["batches"],
+                                "steps": current["steps"], "advice": current["advice"],
+                                "learned": None if current["steps0"] is None else
+                                current["learner"].steps - current["steps0"]})
     finally:
         pol.PolicyEvidence.log_likelihood = original
-        del bank.initial_policy
+        del bank.initial_policy, bank.greedy_action
     return out
 
 
@@ -125,6 +151,8 @@ def main(argv=None) -> None:
     ap.add_argument("--init-config")
     ap.add_argument("--init-bank")
     ap.add_argument("--online", default="{}", help="JSON learner parameters for the online copy")
+    ap.add_argument("--advice-unlearned", action="store_true",
+                    help="rlc-kexp's advice steps are not given to the online learner")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
     if bool(a.init_config) != bool(a.init_bank):
@@ -135,7 +163,8 @@ def main(argv=None) -> None:
     if a.capability not in bank.space.names:
         ap.error(f"--capability must be one of {list(bank.space.names)}")
     runs = trace(cfg, bank, a.capability, a.trials or cfg.experiment.trials, frozen=a.frozen,
-                 init_bank=init_bank, online=json.loads(a.online) or None)
+                 init_bank=init_bank, online=json.loads(a.online) or None,
+                 advice_unlearned=a.advice_unlearned)
     if a.out:
         with open(a.out, "w") as f:
             json.dump(runs, f)

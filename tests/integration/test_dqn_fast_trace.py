@@ -74,3 +74,18 @@ def test_the_online_options_change_only_the_online_learner(small):
     for a, b in zip(never, frozen, strict=True):
         assert a["estimates"] == b["estimates"]
     assert any(a["estimates"] != b["estimates"] for a, b in zip(soon, never))
+
+
+def test_advice_unlearned_withholds_exactly_the_advice_steps(small):
+    mod = _module()
+    cfg, path = small
+    plain = mod.trace(cfg, load_bank(cfg, path), "fast", 1)
+    unlearned = mod.trace(cfg, load_bank(cfg, path), "fast", 1, advice_unlearned=True)
+    for a, b in zip(plain, unlearned, strict=True):
+        assert a["learned"] == a["steps"]  # normally every transition reaches the learner
+        assert b["learned"] == b["steps"] - b["advice"]
+        assert [x["advice"] for x in b["batches"]] == sorted(x["advice"] for x in b["batches"])
+        if a["agent"] == "rlc":  # no advice: the option changes nothing
+            assert a["advice"] == b["advice"] == 0 and a["estimates"] == b["estimates"]
+        else:
+            assert b["advice"] > 0
