@@ -38,6 +38,8 @@ from capframe_plugins.tasks.navigation import NavigationTask
 import capframe  # noqa: F401  (registers the gymnasium id)
 from capframe.agent import PretrainParams, pretrain_policy
 
+from _budget import Counting, Done  # benchmarks/ is on sys.path when run as a script
+
 PARAMS = DQNParams(gamma=0.95, lr=1e-3, hidden=(64, 64), batch_size=32, buffer_size=50_000,
                    learning_starts=500, train_freq=4, target_update=500, huber_delta=1.0,
                    max_grad_norm=10.0)
@@ -74,39 +76,17 @@ def sb3(steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0), steps / (time.process_time() - c0)
 
 
-class _Done(Exception):
-    pass
-
-
-class _Counting:
-    """Stops a loop after exactly ``budget`` steps (one extra call per step on capframe's
-    side only, so the ratio is conservative)."""
-
-    def __init__(self, task, budget):
-        self.task, self.left = task, budget
-        self.action_space = task.action_space
-
-    def reset_index(self, **kw):
-        return self.task.reset_index(**kw)
-
-    def step_index(self, a):
-        self.left -= 1
-        if self.left < 0:
-            raise _Done
-        return self.task.step_index(a)
-
-
 def capframe_dqn(steps: int, seed: int) -> float:
     task = NavigationTask(capabilities=PERSON)
     task.reset_index(seed=seed)
     learner = DQN(task.n_discrete_states, 9, attrs.evolve(PARAMS, seed=seed),
                   task.state_features())
-    counting = _Counting(task, steps)
+    counting = Counting(task, steps)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         pretrain_policy(counting, learner, PretrainParams(epsilon_start=EPS, epsilon_end=EPS),
                         10**9, random.Random(seed))
-    except _Done:
+    except Done:
         pass
     return steps / (time.perf_counter() - t0), steps / (time.process_time() - c0)
 

@@ -36,6 +36,8 @@ from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
 from capframe_plugins.models.joint import JointCapabilityModel
 from capframe_plugins.tasks.navigation import NavigationTask
 
+from _budget import Counting, Done  # benchmarks/ is on sys.path when run as a script
+
 ALPHA, GAMMA, EPS = 0.1, 0.95, 0.4
 
 
@@ -65,12 +67,12 @@ def capframe_plain(steps: int, seed: int) -> float:
     task.reset_index(seed=seed)
     learner = TabularQ(task.n_discrete_states, 9, TabularQParams(alpha=ALPHA, gamma=GAMMA))
     # count steps exactly: run episodes until the budget is spent
-    counting = _Counting(task, steps)
+    counting = Counting(task, steps)
     t0 = time.perf_counter()
     try:
         pretrain_policy(counting, learner, PretrainParams(epsilon_start=EPS, epsilon_end=EPS),
                         10**9, random.Random(seed))
-    except _Done:
+    except Done:
         pass
     return steps / (time.perf_counter() - t0)
 
@@ -88,39 +90,14 @@ def capframe_rlc(steps: int, seed: int, vision: bool = False) -> float:
     session = Session.from_task(task, JointCapabilityModel(space, space.independent_log_prior(0.8)),
                                 sources, bank=bank, rng=np.random.default_rng(seed))
     learner = bank.initial_policy("random")
-    counting = _Counting(task, steps)
+    counting = Counting(task, steps)
     t0 = time.perf_counter()
     try:
         run_online(counting, learner, session, bank, AgentParams(epsilon=EPS), 10**9,
                    random.Random(seed))
-    except _Done:
+    except Done:
         pass
     return steps / (time.perf_counter() - t0)
-
-
-class _Done(Exception):
-    pass
-
-
-class _Counting:
-    """Stops a loop after exactly ``budget`` steps (adds one call per step to capframe's
-    side only, so the ratio is conservative)."""
-
-    def __init__(self, task, budget):
-        self.task, self.left = task, budget
-        self.action_space = task.action_space
-
-    def reset_index(self, **kw):
-        return self.task.reset_index(**kw)
-
-    def step_index(self, a):
-        self.left -= 1
-        if self.left < 0:
-            raise _Done
-        return self.task.step_index(a)
-
-    def cues(self):
-        return self.task.cues()
 
 
 def main() -> None:

@@ -19,6 +19,7 @@ import hypothesis.strategies as st
 import numpy as np
 
 from capframe.capabilities import CapabilitySpace
+from capframe_plugins.learners.tabular_q import TabularQ
 
 NEG_INF = -math.inf
 
@@ -90,3 +91,15 @@ def spaces_with_evidence(min_k: int = 1, max_k: int = 6, **kw):
     """``(space, [L_1, ..., L_m])`` with vectors sized for the space."""
     return capability_spaces(min_k, max_k).flatmap(
         lambda s: st.tuples(st.just(s), evidence_sequences(s.n_combinations, **kw)))
+
+
+class NoTableQ(TabularQ):
+    """A tabular learner without ``.table``: forces the policy bank's generic (non-tabular)
+    path, with the same values."""
+
+    @property
+    def table(self):
+        raise AttributeError("table")
+
+    def batch_action_values(self, observations):
+        return np.array([self.q[int(o)] for o in observations], dtype=np.float64)

@@ -24,6 +24,7 @@ from capframe_plugins.evidence.policy import (
     policy_log_probs,
 )
 from capframe_plugins.learners.tabular_q import TabularQ
+from strategies import NoTableQ as _NoTable
 from capframe_plugins.models.joint import JointCapabilityModel
 
 LIKELIHOODS = ["boltzmann", "epsilon-greedy"]
@@ -100,15 +101,6 @@ def by_hand(states, actions, masks, variant, weight=1.0, **kw):
 # ---------------------------------------------------------------------------------------
 
 
-class _NoTable(TabularQ):
-    """The same learner without ``.table``: the bank's generic (non-tabular) path."""
-
-    @property
-    def table(self):
-        raise AttributeError("table")
-
-    def batch_action_values(self, observations):
-        return np.array([self.q[int(o)] for o in observations], dtype=np.float64)
 
 
 def _bank(cls=TabularQ, visits=None) -> PolicyBank:

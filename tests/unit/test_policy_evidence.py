@@ -20,6 +20,7 @@ from capframe_plugins.evidence.policy import (
     policy_log_probs,
 )
 from capframe_plugins.learners.tabular_q import TabularQ
+from strategies import NoTableQ as _NoTable
 
 LIKELIHOODS = ["boltzmann", "epsilon-greedy"]
 
@@ -165,15 +166,6 @@ def _tabular(q) -> TabularQ:
     return t
 
 
-class _NoTable(TabularQ):
-    """The same learner without ``.table``: forces the bank's non-tabular path."""
-
-    @property
-    def table(self):
-        raise AttributeError("table")
-
-    def batch_action_values(self, observations):
-        return np.array([self.q[int(o)] for o in observations], dtype=np.float64)
 
 
 def _bank(cls=TabularQ) -> PolicyBank:
