@@ -53,6 +53,9 @@ class Task(gym.Env, abc.ABC):
       source built around a real detector callable. Cues are asked for only when an evidence
       source reads them (``EvidenceSource.uses_extras``), at evidence steps; they reach the
       source as ``EvidenceBatch.extras``.
+    * Optional model: :meth:`transition_model` gives the MDP over state indices for the
+      current person, so that ``capframe.planning`` can compute exact ``Q*`` (default
+      ``None``).
     """
 
     capability_names: ClassVar[tuple[str, ...]] = ()
@@ -153,6 +156,14 @@ class Task(gym.Env, abc.ABC):
         default) means no task-specific encoding: learners use a one-hot code of the index.
         Override with an encoding that lets values generalise between states (e.g. the
         decoded observation, or one-hot codes of its parts)."""
+        return None
+
+    def transition_model(self):
+        """Optional: the task's MDP for the current person, as a
+        :class:`capframe.planning.TabularModel` over the state indices (transition
+        probabilities and expected rewards), for exact values by value iteration (the
+        ground truth a learned bank is measured against). Default ``None``: no model.
+        Only for a task with a fixed person (``capabilities`` not ``None``)."""
         return None
 
     # -- to implement -----------------------------------------------------------------------

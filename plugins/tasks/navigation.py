@@ -62,6 +62,7 @@ Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
 
 from __future__ import annotations
 
+import math
 from statistics import NormalDist
 
 import attrs
@@ -322,6 +323,53 @@ class NavigationTask(Task):
         out[:, -2] = doors & 1
         out[:, -1] = doors >> 1
         return out
+
+    def transition_model(self):
+        """The MDP over the 504 state indices for the current person (a fixed combination):
+        a :class:`capframe.planning.TabularModel` built from the same move table and rules
+        as :meth:`step_index`. The perceived distance is taken to be the true one: the
+        noise moves the rounded distance only when ``|noise| >= 0.5``, which at the
+        default sigma = 0.05 has probability 1.5e-23 per step (the model's ``note`` gives
+        it for the task's sigma). The time limit is not part of the model."""
+        from capframe.planning import TabularModel
+
+        if self.random_capabilities:
+            raise ValueError("transition_model needs a fixed person: build the task with "
+                             "capabilities=<a combination>, not None")
+        p = self.params
+        fast, can_open = self.person_has("fast"), self.person_has("open")
+        n = self.n_discrete_states
+        probs = np.zeros((n, 9, n))
+        rewards = np.zeros((n, 9))
+        for s in range(n):
+            bits, d, cell = s % 4, (s // 4) % N_DIST, s // (4 * N_DIST)
+            for a in range(9):
+                if a == self.OPEN_DOOR:
+                    cell2, moved = cell, 0
+                    closed = self._adjacent[cell] & ~bits
+                    doors = ([(1.0 - p.refuse_p, bits | closed), (p.refuse_p, bits)]
+                             if closed and can_open else [(1.0, bits)])
+                else:
+                    cell2, moved = self._moves[cell][bits][a]
+                    doors = [(1.0, bits)]
+                behind = max(0, d + moved - 1)
+                person = ([(1.0 - p.slow_step_p, 0), (p.slow_step_p, behind)] if fast
+                          else [(1.0, behind)])
+                for pd, bits2 in doors:
+                    for pp, d2 in person:
+                        r = p.step_reward
+                        if d2 > 1:
+                            r += p.distance_penalty
+                            d2 = 0
+                        if cell2 == self._goal:
+                            r += p.goal_reward
+                        else:
+                            probs[s, a, (cell2 * N_DIST + d2) * 4 + bits2] += pd * pp
+                        rewards[s, a] += pd * pp * r
+        sigma = p.distance_noise
+        miss = math.erfc(0.5 / (sigma * math.sqrt(2.0))) if sigma > 0 else 0.0
+        return TabularModel(probs, rewards, note=f"perceived distance taken as the true one; "
+                                                 f"P(|noise| >= 0.5) = {miss:.2g} per step")
 
     def valid_actions(self, state_index: int):
         return self._valid[state_index] if self.has_action_validity else None
