@@ -45,21 +45,27 @@ def plugins() -> None:
         click.echo(f"conflict: {reg.conflict_message(kind, name)}", err=True)
 
 
-def _load(config: str, overrides: tuple[str, ...]):
-    from capframe.config import load_config
+def parse_overrides(items) -> dict:
+    """``--set KEY=VALUE`` items -> ``{key: value}``, each value read as TOML (a string if
+    it is not TOML)."""
+    import tomllib
 
     parsed = {}
-    for item in overrides:
+    for item in items:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. experiment.trials=3")
         key, value = item.split("=", 1)
-        import tomllib
-
         try:
             parsed[key] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
             parsed[key] = value
-    return load_config(config, overrides=parsed)
+    return parsed
+
+
+def _load(config: str, overrides: tuple[str, ...]):
+    from capframe.config import load_config
+
+    return load_config(config, overrides=parse_overrides(overrides))
 
 
 @main.command()

@@ -1,0 +1,61 @@
+"""experiments/replicates.py at a small size: one run per seed (each its own bank and
+trials), resumable, and a table that pools the seeds' summaries run by run."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("replicates",
+                                                  REPO / "experiments" / "replicates.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_runs_per_seed_resume_and_pool(tmp_path, capsys):
+    mod = _module()
+    sets = ["pretrain.episodes=20", "experiment.episodes=6", "agent.batch_length=2"]
+    args = ["run", str(REPO / "configs" / "navigation-quick.toml"), "--seeds", "0", "1",
+            "--trials", "2", "--out", str(tmp_path), "--workers", "1"]
+    for s in sets:
+        args += ["--set", s]
+    mod.main(args)
+    dirs = sorted(tmp_path.glob("navigation-quick-s*"))
+    assert [d.name for d in dirs] == ["navigation-quick-s0", "navigation-quick-s1"]
+    manifests = [json.loads((d / "manifest.json").read_text()) for d in dirs]
+    assert [m["config"]["seed"] for m in manifests] == [0, 1]
+    assert all(m["config"]["experiment"]["trials"] == 2 for m in manifests)
+    banks = [(d / "bank.npz").read_bytes() for d in dirs]
+    assert banks[0] != banks[1]  # each seed pre-trains its own bank
+    capsys.readouterr()
+    mod.main(args)  # done before: skipped
+    assert capsys.readouterr().out.count("skipped") == 2
+
+    summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
+    out = mod.table([str(d) for d in dirs])
+    row = next(line for line in out.splitlines() if "`rlc`" in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:3] == ["`navigation-quick`", "`rlc`", "2"]
+    early = [s["agents"]["rlc"]["early_mean"][0] for s in summaries]
+    assert cells[3].startswith(f"{sum(early) / 2:.1f} (")
+    # present fast: 2 trials x 2 persons with fast per seed, pooled over the 2 seeds
+    shares = [s["agents"]["rlc"]["estimates"]["final_correct_by_capability"]["fast=1"]
+              for s in summaries]
+    right = round(sum(4 * v for v in shares))
+    assert cells[5].startswith(f"{right / 8:.2f} ({right}/8; {min(shares):.2f} to "
+                               f"{max(shares):.2f})")
+
+
+def test_table_refuses_what_is_not_a_replicate(tmp_path):
+    mod = _module()
+    (tmp_path / "other").mkdir()
+    with pytest.raises(SystemExit, match="NAME-s<seed>"):
+        mod.table([str(tmp_path / "other")])
