@@ -162,6 +162,13 @@ class DQNParams:
     threads: int = attrs.field(default=1, validator=non_negative)
     """``torch.set_num_threads`` when the learner is built (a process-wide setting; 1: one
     thread per worker process, so parallel workers do not contend; 0: leave it alone)."""
+    ensemble: int = attrs.field(default=1, validator=at_least_one)
+    """``dqn`` only: networks per policy. Above 1, each policy is an ensemble of this many
+    DQNs (initial weights and minibatches from seeds derived from ``seed``) that learn from
+    the same transitions, each sampling its own minibatches, and act on, and answer the
+    bank with, the mean of their values: the approximation errors of independently
+    initialised networks partly cancel (measured on navigation, docs/results/dqn.md). Costs
+    that many times the gradient steps; 1 is a plain DQN."""
     unknown_fraction: float = attrs.field(default=0.2, validator=unit_interval)
     """``dqn-conditioned`` only: share of pre-training episodes in which the network is not
     told the person's combination (trains the random-capability policy); 0.2 gives each of
@@ -594,9 +601,118 @@ def task_features(params: DQNParams, task) -> np.ndarray | None:
     return None if feats is None else np.asarray(feats, dtype=np.float32)
 
 
-def _factory(params: DQNParams, task) -> DQN:
+def _factory(params: DQNParams, task) -> DQN | DQNEnsemble:
     feats = task_features(params, task)
+    if params.ensemble > 1:
+        return DQNEnsemble(task.n_discrete_states, task.action_space.n, params, feats,
+                           task_meta(task))
     return DQN(task.n_discrete_states, task.action_space.n, params, feats, task_meta(task))
+
+
+def member_seeds(seed: int, m: int) -> list[int]:
+    """Seeds of an ensemble's ``m`` networks, derived from ``seed`` (distinct from the seeds
+    of other ensembles' members, unlike ``seed + i``)."""
+    return [int(x) for x in np.random.SeedSequence(seed, spawn_key=(2,)).generate_state(m)]
+
+
+class DQNEnsemble(Learner):
+    """``params.ensemble`` DQNs trained on the same transitions, acting on their mean.
+
+    Every transition goes to every member (each keeps its replay buffer and draws its own
+    minibatches, from its own seed); :meth:`action_values` and the bank's values are the
+    members' mean, greedy choices the argmax of the mean over the enabled actions. The
+    checkpoint holds each member's arrays under ``member{i}.``. Costs ``ensemble`` times
+    the gradient steps of one DQN, the same environment steps."""
+
+    observation_kind = "index"
+
+    def __init__(self, n_states: int, n_actions: int, params: DQNParams,
+                 features: np.ndarray | None = None, meta: dict[str, Any] | None = None):
+        if params.ensemble < 2:
+            raise ConfigError(f"DQNEnsemble needs ensemble >= 2, got {params.ensemble}")
+        self.params = params
+        self.n_states, self.n_actions = n_states, n_actions
+        self.features = features
+        self.members = [DQN(n_states, n_actions, attrs.evolve(params, seed=sd), features, meta)
+                        for sd in member_seeds(params.seed, params.ensemble)]
+        self.meta = dict(self.members[0].meta, learner=type(self).__name__,
+                         params=attrs.asdict(params))
+        self._all = list(range(n_actions))
+        self._rows: dict[int, list[float]] = {}
+        self._version = self._trained()
+
+    def _trained(self) -> int:
+        return sum(m._adam_t for m in self.members)
+
+    @property
+    def _adam_t(self) -> int:
+        """Gradient steps of the first member (0: the ensemble has not learned yet)."""
+        return self.members[0]._adam_t
+
+    @property
+    def steps(self) -> int:
+        return self.members[0].steps
+
+    @property
+    def visits(self) -> list[int]:
+        return self.members[0].visits
+
+    def _row(self, s: int) -> list[float]:
+        row = self._rows.get(s)
+        if row is None:
+            row = self._rows[s] = [sum(v) / len(self.members) for v in
+                                   zip(*(m._row(s) for m in self.members))]
+        return row
+
+    def action_values(self, observation) -> np.ndarray:
+        return np.array(self._row(int(observation)), dtype=np.float64)
+
+    def batch_action_values(self, observations: Sequence) -> np.ndarray:
+        return np.mean([m.batch_action_values(observations) for m in self.members], axis=0)
+
+    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
+        row = self._row(observation)
+        return max(self._all if enabled is None else enabled, key=row.__getitem__)
+
+    def update(self, observation, action, reward, next_observation, terminated, truncated,
+               next_enabled=None) -> None:
+        for m in self.members:
+            m.update(observation, action, reward, next_observation, terminated, truncated,
+                     next_enabled)
+        version = self._trained()
+        if version != self._version:
+            self._version = version
+            self._rows = {}
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {f"member{i}.{k}": v for i, m in enumerate(self.members)
+                for k, v in m.state_dict().items()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        saved = sorted({k.split(".", 1)[0] for k in state if k.startswith("member")})
+        want = [f"member{i}" for i in range(len(self.members))]
+        if sorted(saved) != sorted(want):
+            raise CheckpointError(f"dqn ensemble: saved members {saved}, expected {want} "
+                                  f"(ensemble = {len(self.members)})")
+        for i, m in enumerate(self.members):
+            prefix = f"member{i}."
+            m.load_state_dict({k[len(prefix):]: v for k, v in state.items()
+                               if k.startswith(prefix)})
+        self._rows = {}
+        self._version = self._trained()
+
+    def copy(self) -> DQNEnsemble:
+        new = DQNEnsemble(self.n_states, self.n_actions, self.params, self.features,
+                          self.members[0].meta)
+        new.load_state_dict(self.state_dict())
+        return new
+
+    def save(self, path: str | Path) -> Path:
+        return save_arrays(path, self.state_dict(), self.meta)
+
+    def load(self, path: str | Path) -> None:
+        arrays, _ = load_arrays(path, expected_meta=self.meta)
+        self.load_state_dict(arrays)
 
 
 # ------------------------------------------------------------------------------------------
@@ -628,6 +744,9 @@ def conditioned_features(params: DQNParams, task) -> np.ndarray:
 
 def conditioned_master(params: DQNParams, task) -> tuple[DQN, int]:
     """The one network, over the augmented index ``slot * n + s``, and ``n``."""
+    if params.ensemble != 1:
+        raise ConfigError(f"learner.ensemble = {params.ensemble}: dqn-conditioned is one "
+                          "network; ensembles are for dqn (one ensemble per policy)")
     n = task.n_discrete_states
     feats = conditioned_features(params, task)
     meta = task_meta(task)
