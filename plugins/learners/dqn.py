@@ -7,6 +7,11 @@ Two learners, swappable with ``tabular-q`` by the config's ``[learner] name`` al
 * ``dqn-conditioned``: one network ``Q(s, c)`` whose input is the state's features and the
   capability vector; it *is* the whole policy bank (:class:`ConditionedBank`).
 
+With ``ensemble = M`` (``dqn`` only) each policy is a :class:`DQNEnsemble` of ``M`` such
+networks acting on their mean: the bank's approximation errors, which decide the policy
+evidence where the exact values nearly tie, partly cancel (docs/results/dqn.md,
+"Replicates").
+
 torch is imported only when a learner is built (``pip install 'capframe[dqn]'``).
 
 **Observations.** The agent loop works on the task's state index (``reset_index`` /
