@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from capframe_plugins.tasks.navigation import NavigationTask
 
 from capframe.config import load_config
 from capframe.experiment import load_bank, pretrain
 from capframe.planning import value_iteration
-from capframe_plugins.tasks.navigation import NavigationTask
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -9,9 +9,9 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from capframe_plugins.tasks.navigation import N_DIST, NavigationParams, NavigationTask
 
 from capframe.planning import TabularModel, exact_tables, value_iteration
-from capframe_plugins.tasks.navigation import N_DIST, NavigationParams, NavigationTask
 
 GAMMA = 0.95  # paper Fig. 2b
 
