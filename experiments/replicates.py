@@ -46,7 +46,7 @@ def run(config: str, seeds, trials: int, out: Path, workers: int, overrides) -> 
             sets["experiment.trials"] = trials
         cfg = load_config(config, overrides=sets)
         t0 = time.perf_counter()
-        run_experiment(cfg, target, workers=workers, resume=(target / "parts").is_dir(),
+        run_experiment(cfg, target, workers=workers, resume=(target / "parts" / "config.sha256").is_file(),
                        plots=False, log=lambda m: None)
         print(f"{target}: {time.perf_counter() - t0:.1f} s")
 
