@@ -216,7 +216,28 @@ def _digest(a: np.ndarray | None) -> str:
                                                       ).hexdigest()[:16]
 
 
-class DQN(Learner):
+class _RowLearner(Learner):
+    """What :class:`DQN` and :class:`DQNEnsemble` share: acting on a cached value row per
+    state (``_row``, ``_all``) and checkpoint files with the learner's manifest (``meta``)."""
+
+    def action_values(self, observation) -> np.ndarray:
+        return np.array(self._row(int(observation)), dtype=np.float64)
+
+    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
+        row = self._row(observation)
+        # max() returns the first maximal element: ties go to the earliest enabled action
+        return max(self._all if enabled is None else enabled, key=row.__getitem__)
+
+    def save(self, path: str | Path) -> Path:
+        """``.safetensors`` or ``.npz`` (by suffix) plus a JSON manifest (see module doc)."""
+        return save_arrays(path, self.state_dict(), self.meta)
+
+    def load(self, path: str | Path) -> None:
+        arrays, _ = load_arrays(path, expected_meta=self.meta)
+        self.load_state_dict(arrays)
+
+
+class DQN(_RowLearner):
     """DQN over ``n_states`` state indices with a feature table (``features``: ``(n_states,
     d)`` or ``None`` for one-hot) and ``n_actions`` discrete actions.
 
@@ -370,10 +391,7 @@ class DQN(Learner):
             self._rows[s] = row
         return row
 
-    # -- acting -----------------------------------------------------------------------------
-    def action_values(self, observation) -> np.ndarray:
-        return np.array(self._row(int(observation)), dtype=np.float64)
-
+    # -- acting (action_values, greedy_action: _RowLearner) ---------------------------------
     def batch_action_values(self, observations: Sequence) -> np.ndarray:
         idx = np.asarray(observations, dtype=np.intp)
         if self._small:
@@ -385,11 +403,6 @@ class DQN(Learner):
             return self._qtab[idx].astype(np.float64)
         t = self._torch.from_numpy(idx.astype(np.int64)).to(self.device)
         return self._forward(self._layers, t).cpu().numpy().astype(np.float64)
-
-    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
-        row = self._row(observation)
-        # max() returns the first maximal element: ties go to the earliest enabled action
-        return max(self._all if enabled is None else enabled, key=row.__getitem__)
 
     # -- learning ---------------------------------------------------------------------------
     def _reset_optimiser(self) -> None:
@@ -573,14 +586,6 @@ class DQN(Learner):
         new.load_state_dict(self.state_dict())
         return new
 
-    def save(self, path: str | Path) -> Path:
-        """``.safetensors`` or ``.npz`` (by suffix) plus a JSON manifest (see module doc)."""
-        return save_arrays(path, self.state_dict(), self.meta)
-
-    def load(self, path: str | Path) -> None:
-        arrays, _ = load_arrays(path, expected_meta=self.meta)
-        self.load_state_dict(arrays)
-
 
 # ------------------------------------------------------------------------------------------
 # building from a task
@@ -620,7 +625,7 @@ def member_seeds(seed: int, m: int) -> list[int]:
     return [int(x) for x in np.random.SeedSequence(seed, spawn_key=(2,)).generate_state(m)]
 
 
-class DQNEnsemble(Learner):
+class DQNEnsemble(_RowLearner):
     """``params.ensemble`` DQNs trained on the same transitions, acting on their mean.
 
     Every transition goes to every member (each keeps its replay buffer and draws its own
@@ -644,14 +649,13 @@ class DQNEnsemble(Learner):
                          params=attrs.asdict(params))
         self._all = list(range(n_actions))
         self._rows: dict[int, list[float]] = {}
-        self._version = self._trained()
-
-    def _trained(self) -> int:
-        return sum(m._adam_t for m in self.members)
+        self._version = self._adam_t
 
     @property
     def _adam_t(self) -> int:
-        """Gradient steps of the first member (0: the ensemble has not learned yet)."""
+        """Gradient steps of the first member (0: the ensemble has not learned yet). The
+        members see the same transitions with the same schedule, so they take their
+        gradient steps together: this changes exactly when the mean's weights do."""
         return self.members[0]._adam_t
 
     @property
@@ -669,22 +673,15 @@ class DQNEnsemble(Learner):
                                    zip(*(m._row(s) for m in self.members))]
         return row
 
-    def action_values(self, observation) -> np.ndarray:
-        return np.array(self._row(int(observation)), dtype=np.float64)
-
     def batch_action_values(self, observations: Sequence) -> np.ndarray:
         return np.mean([m.batch_action_values(observations) for m in self.members], axis=0)
-
-    def greedy_action(self, observation, enabled: Sequence[int] | None = None) -> int:
-        row = self._row(observation)
-        return max(self._all if enabled is None else enabled, key=row.__getitem__)
 
     def update(self, observation, action, reward, next_observation, terminated, truncated,
                next_enabled=None) -> None:
         for m in self.members:
             m.update(observation, action, reward, next_observation, terminated, truncated,
                      next_enabled)
-        version = self._trained()
+        version = self._adam_t
         if version != self._version:
             self._version = version
             self._rows = {}
@@ -696,7 +693,7 @@ class DQNEnsemble(Learner):
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         saved = sorted({k.split(".", 1)[0] for k in state if k.startswith("member")})
         want = [f"member{i}" for i in range(len(self.members))]
-        if sorted(saved) != sorted(want):
+        if set(saved) != set(want):
             raise CheckpointError(f"dqn ensemble: saved members {saved}, expected {want} "
                                   f"(ensemble = {len(self.members)})")
         for i, m in enumerate(self.members):
@@ -704,20 +701,13 @@ class DQNEnsemble(Learner):
             m.load_state_dict({k[len(prefix):]: v for k, v in state.items()
                                if k.startswith(prefix)})
         self._rows = {}
-        self._version = self._trained()
+        self._version = self._adam_t
 
     def copy(self) -> DQNEnsemble:
         new = DQNEnsemble(self.n_states, self.n_actions, self.params, self.features,
                           self.members[0].meta)
         new.load_state_dict(self.state_dict())
         return new
-
-    def save(self, path: str | Path) -> Path:
-        return save_arrays(path, self.state_dict(), self.meta)
-
-    def load(self, path: str | Path) -> None:
-        arrays, _ = load_arrays(path, expected_meta=self.meta)
-        self.load_state_dict(arrays)
 
 
 # ------------------------------------------------------------------------------------------

@@ -4,10 +4,10 @@ not; the dL figure is the policy source's likelihood ratio."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
+import experiment_scripts
 import numpy as np
 import pytest
 from capframe_plugins.tasks.navigation import NavigationTask
@@ -17,13 +17,6 @@ from capframe.experiment import load_bank, pretrain
 from capframe.planning import value_iteration
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _module(name):
-    spec = importlib.util.spec_from_file_location(name, REPO / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +29,8 @@ def small(tmp_path_factory):
 
 
 def test_exact_bank_and_accuracy_figures(small, capsys):
-    acc = _module("bank_accuracy")
-    trace = _module("dqn_fast_trace")
+    acc = experiment_scripts.load("bank_accuracy")
+    trace = experiment_scripts.load("dqn_fast_trace")
     cfg, tmp = small
     acc.main([str(REPO / "configs" / "navigation-quick.toml"), str(tmp / "bank.npz"),
               "--write-exact", str(tmp / "exact.npz")])
@@ -72,7 +65,7 @@ def test_exact_bank_and_accuracy_figures(small, capsys):
 
 
 def test_exact_bank_needs_a_tabular_config(small, tmp_path):
-    acc = _module("bank_accuracy")
+    acc = experiment_scripts.load("bank_accuracy")
     _cfg, tmp = small
     with pytest.raises(SystemExit):
         acc.main([str(REPO / "configs" / "navigation-dqn.toml"), str(tmp / "bank.npz"),

@@ -4,7 +4,6 @@ makes it, each batch's L is the sum of its pairs' log-probabilities, and the lea
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -12,18 +11,12 @@ import pytest
 
 pytest.importorskip("torch")
 
+import experiment_scripts
+
 from capframe.config import load_config
 from capframe.experiment import load_bank, pretrain, run_job
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("dqn_fast_trace",
-                                                  REPO / "experiments" / "dqn_fast_trace.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +32,7 @@ def small(tmp_path_factory):
 def test_tracing_leaves_the_run_unchanged_and_batches_add_up(small):
     from capframe_plugins.evidence.policy import PolicyEvidence
 
-    mod = _module()
+    mod = experiment_scripts.load("dqn_fast_trace")
     cfg, path = small
     bank = load_bank(cfg, path)
     original = PolicyEvidence.log_likelihood
@@ -61,7 +54,7 @@ def test_tracing_leaves_the_run_unchanged_and_batches_add_up(small):
 
 
 def test_the_online_options_change_only_the_online_learner(small):
-    mod = _module()
+    mod = experiment_scripts.load("dqn_fast_trace")
     cfg, path = small
     bank = load_bank(cfg, path)
     # loaded_learning_starts 32: the copy trains within the first batches; 10**9: never
@@ -77,7 +70,7 @@ def test_the_online_options_change_only_the_online_learner(small):
 
 
 def test_advice_unlearned_withholds_exactly_the_advice_steps(small):
-    mod = _module()
+    mod = experiment_scripts.load("dqn_fast_trace")
     cfg, path = small
     plain = mod.trace(cfg, load_bank(cfg, path), "fast", 1)
     unlearned = mod.trace(cfg, load_bank(cfg, path), "fast", 1, advice_unlearned=True)

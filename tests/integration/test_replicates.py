@@ -3,25 +3,17 @@ trials), resumable, and a table that pools the seeds' summaries run by run."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
+import experiment_scripts
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("replicates",
-                                                  REPO / "experiments" / "replicates.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_runs_per_seed_resume_and_pool(tmp_path, capsys):
-    mod = _module()
+    mod = experiment_scripts.load("replicates")
     sets = ["pretrain.episodes=20", "experiment.episodes=6", "agent.batch_length=2"]
     args = ["run", str(REPO / "configs" / "navigation-quick.toml"), "--seeds", "0", "1",
             "--trials", "2", "--out", str(tmp_path), "--workers", "1"]
@@ -55,7 +47,7 @@ def test_runs_per_seed_resume_and_pool(tmp_path, capsys):
 
 
 def test_table_refuses_what_is_not_a_replicate(tmp_path):
-    mod = _module()
+    mod = experiment_scripts.load("replicates")
     (tmp_path / "other").mkdir()
     with pytest.raises(SystemExit, match="NAME-s<seed>"):
         mod.table([str(tmp_path / "other")])

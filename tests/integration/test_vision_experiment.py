@@ -4,10 +4,10 @@ contribution records an experiment writes."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import shutil
 from pathlib import Path
 
+import experiment_scripts
 import pytest
 
 from capframe.config import config_from_mapping
@@ -68,16 +68,8 @@ def test_resume_keeps_the_contributions_of_finished_jobs(tiny_run, tmp_path):
         (tiny_run / "contributions.csv").read_bytes()
 
 
-def _experiment_module():
-    spec = importlib.util.spec_from_file_location("vision_fusion",
-                                                  REPO / "experiments" / "vision_fusion.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_variants_switch_the_sources_by_config():
-    mod = _experiment_module()
+    mod = experiment_scripts.load("vision_fusion")
     import tomllib
 
     raw = tomllib.loads((REPO / "configs" / "vision-quick.toml").read_text())
@@ -99,7 +91,7 @@ def test_small_vision_experiment(tmp_path):
     fused with the policy, is not worse than the policy alone by more than the margin."""
     import tomllib
 
-    mod = _experiment_module()
+    mod = experiment_scripts.load("vision_fusion")
     raw = tomllib.loads((REPO / "configs" / "vision-quick.toml").read_text())
     raw["experiment"].update(trials=2, episodes=40)
     raw["pretrain"]["episodes"] = 1000
@@ -115,7 +107,6 @@ def test_small_vision_experiment(tmp_path):
     shifts = v["both-good"]["shift_towards_truth"]["vision"]
     assert shifts["fast=1"] > 0 and shifts["fast=0"] > 0
     assert all(Path(p).stat().st_size > 0 for p in res["figures"])
-
 
 
 def test_contributions_follow_record_every(tmp_path):
