@@ -17,6 +17,7 @@ from __future__ import annotations
 import random
 
 import attrs
+import numpy as np
 
 from capframe.bank import PolicyBank
 from capframe.interfaces import Learner, Task
@@ -54,6 +55,16 @@ class AgentParams:
     """d: an action is enabled when all its capabilities have marginal >= d."""
     batch_length: int = attrs.field(default=10, validator=at_least_one)
     """l: evidence pairs per posterior update."""
+    probe: float = attrs.field(default=0.1, validator=unit_interval)
+    """A way back from a wrong mask (``rlc``, ``rlc-kexp``): the probability that an
+    exploratory step tries a *masked* action instead, ``probe / (1 + probes / probe_decay)``
+    (decaying with the probes made so far, never quite to 0), the action drawn with weight
+    the uncertainty (binary entropy) of its requirement being met under the current
+    marginals, so the least certain capability is tested first. Its outcome is evidence
+    (outcome source); as an exploratory step it is never policy evidence. 0: never (the
+    paper)."""
+    probe_decay: int = attrs.field(default=200, validator=at_least_one)
+    """Probes after which the probing probability has halved."""
     evidence_min_visits: int = attrs.field(default=0, validator=non_negative)
     """A greedy pair counts as evidence only once the learner has updated its values in that
     state this many times online: only actions of the *improved* policy, not ones inherited
@@ -83,14 +94,24 @@ class OnlineResult:
 
 def run_online(task: Task, learner: Learner, session: Session | None, bank: PolicyBank | None,
                params: AgentParams, episodes: int, rng: random.Random, *, guided: bool = False,
-               record_every: int = 1) -> OnlineResult:
+               record_every: int = 1, changes=()) -> OnlineResult:
     """Run ``episodes`` episodes of online learning. ``session=None`` is the ``rl`` agent.
-    With a task that declares action validity, every choice (greedy, random, advice) and
-    every bootstrap is among the actions both valid and enabled."""
+    With a task that declares action validity, every choice (greedy, random, advice, probe)
+    and every bootstrap is among the actions both valid and enabled (a probe: valid and
+    masked). ``changes``: ``[(episode, combination)]``, the person's combination from that
+    episode on."""
     n_actions = task.action_space.n
     all_actions = list(range(n_actions))
     enabled = session.enabled_actions if session is not None else all_actions
     available = _available_actions(task)
+    valid_of = task.valid_actions if getattr(task, "has_action_validity", False) else None
+    schedule = dict(changes)
+    probe0 = params.probe if session is not None else 0.0
+    probe_decay = params.probe_decay
+    probes = 0
+    masked_cache: dict = {}
+    observe_all = session is not None and session.wants_exploratory
+    outcomes = session is not None and session.wants_outcomes
     estimates = []
     if session is not None:
         estimates.append((0, tuple(float(m) for m in session.marginals)))
@@ -109,6 +130,8 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
     cues = task.cues if session is not None and session.wants_extras else None
     for ep in range(episodes):
         eps = params.epsilon_at(ep)
+        if ep in schedule:
+            task.set_capabilities(schedule[ep])  # takes effect at this reset
         s = task.reset_index()
         g = 0.0
         while True:
@@ -116,7 +139,14 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
             if rand() < eps:
                 explore = True
                 kk = k0 * (1.0 - advice / k_decay) if advice < k_decay else 0.0
-                if guided and kk > 0.0 and rand() < kk:
+                if probe0 and len(enabled) < n_actions and \
+                        rand() * (1.0 + probes / probe_decay) < probe0:
+                    a = _probe(session, s, enabled, valid_of, masked_cache, rand)
+                    if a is None:
+                        a = choices[int(rand() * len(choices))]
+                    else:
+                        probes += 1
+                elif guided and kk > 0.0 and rand() < kk:
                     a = bank.greedy_action(session.estimate, s, choices)
                     advice += 1
                 else:
@@ -133,8 +163,16 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                 informative = n_s >= min_visits
             else:
                 informative = True
-            if session is not None and not explore and informative:
-                if session.observe(s, a, False, choices, cues() if cues else None):
+            if session is not None and (informative or observe_all) and \
+                    (not explore or observe_all):
+                if outcomes:
+                    done = session.observe(s, a, explore or not informative, choices,
+                                           cues() if cues else None, next_observation=s2,
+                                           reward=r, terminated=terminated,
+                                           truncated=truncated)
+                else:
+                    done = session.observe(s, a, False, choices, cues() if cues else None)
+                if done:
                     enabled = session.enabled_actions
                     updates += 1
                     if updates % record_every == 0:
@@ -154,6 +192,45 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
         # with record_every > 1 the last update may be unrecorded: keep the final estimate
         estimates.append((session.n_evidence, tuple(float(m) for m in session.marginals)))
     return OnlineResult(returns, estimates, total_steps)
+
+
+def _probe(session: Session, state, enabled, valid_of, cache: dict, rand) -> int | None:
+    """A masked (and valid) action to try in ``state``, drawn with weight the uncertainty of
+    its requirement being met (binary entropy under the current marginals, plus a little, so
+    that a confident mask is still tested now and then) times how much its outcome here can
+    tell (:meth:`Session.informativeness`). None when no masked action is worth trying
+    here (none masked, or its outcome is the same for every combination)."""
+    valid = valid_of(state) if valid_of is not None else None
+    key = (session.estimate, valid)
+    masked = cache.get(key)
+    if masked is None:
+        on = set(enabled)
+        masked = [a for a in (valid if valid is not None else range(session.n_actions))
+                  if a not in on]
+        cache[key] = masked
+    if not masked:
+        return None
+    info = [session.informativeness(state, a) for a in masked]
+    if max(info) < PROBE_MIN_INFORMATIVENESS:
+        return None
+    marg = session.marginals
+    req = session.requirements
+    weights = []
+    for a, v in zip(masked, info):
+        p = float(np.prod(marg[req[a]]))
+        h = 0.0 if p <= 0.0 or p >= 1.0 else -(p * np.log(p) + (1 - p) * np.log(1 - p))
+        weights.append((h + 0.01) * v)
+    u = rand() * sum(weights)
+    for a, w in zip(masked, weights):
+        u -= w
+        if u <= 0.0:
+            return a
+    return masked[-1]
+
+
+PROBE_MIN_INFORMATIVENESS = 0.05
+"""A masked action is probed in a state only where the simulated persons' outcomes of it
+differ by at least this much (total variation): elsewhere its outcome tells nothing."""
 
 
 def _available_actions(task: Task):

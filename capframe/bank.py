@@ -13,6 +13,8 @@ from capframe.capabilities import CapabilitySpace
 from capframe.checkpoint import load_arrays, save_arrays
 from capframe.errors import CheckpointError
 from capframe.interfaces import Learner
+from capframe.outcomes import FORMAT as OUTCOME_FORMAT
+from capframe.outcomes import OutcomeCounts
 
 
 class PolicyBank:
@@ -21,7 +23,7 @@ class PolicyBank:
 
     def __init__(self, space: CapabilitySpace, action_names: Sequence[str],
                  policies: Sequence[Learner], random_policy: Learner,
-                 meta: dict[str, Any] | None = None):
+                 meta: dict[str, Any] | None = None, outcomes: OutcomeCounts | None = None):
         if len(policies) != space.n_combinations:
             raise ValueError(f"{len(policies)} policies for {space.n_combinations} combinations")
         self.space = space
@@ -30,6 +32,12 @@ class PolicyBank:
         self.random_policy = random_policy
         self.meta = dict(meta or {})
         self._stacked: np.ndarray | None = None
+        self.outcomes = outcomes
+        """What the simulated persons did in pre-training (:class:`OutcomeCounts`), or
+        ``None`` for a bank saved before capframe recorded it."""
+        self.cache: dict = {}
+        """Per-process memo for evidence sources (tables built once per bank, not once per
+        session)."""
 
     @property
     def n_actions(self) -> int:
@@ -83,6 +91,7 @@ class PolicyBank:
         meta = dict(self.meta)
         meta.update(capabilities=list(self.space.names), actions=list(self.action_names),
                     learner=type(self.random_policy).__name__)
+        add_outcomes(arrays, meta, self.outcomes)
         return save_arrays(path, arrays, meta)
 
     @classmethod
@@ -95,6 +104,7 @@ class PolicyBank:
                     "learner": type(learner).__name__}
         expected.update(expected_meta or {})
         arrays, meta = load_arrays(path, expected_meta=expected)
+        outcomes = read_outcomes(arrays, meta, path)
 
         def part(prefix: str) -> dict[str, np.ndarray]:
             got = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
@@ -109,4 +119,25 @@ class PolicyBank:
             policies.append(p)
         rp = make_learner()
         rp.load_state_dict(part("random."))
-        return cls(space, action_names, policies, rp, meta)
+        return cls(space, action_names, policies, rp, meta, outcomes)
+
+
+def add_outcomes(arrays: dict, meta: dict, outcomes: OutcomeCounts | None) -> None:
+    """Put a bank's outcome counts into the arrays and meta of its file."""
+    if outcomes is not None:
+        arrays.update(outcomes.arrays("outcomes."))
+        meta["outcome_counts"] = OUTCOME_FORMAT
+
+
+def read_outcomes(arrays: dict, meta: dict, path) -> OutcomeCounts | None:
+    """A bank file's outcome counts; ``None`` for a bank saved before they were recorded
+    (the outcome source then refuses it with a message, unless the task has a model)."""
+    version = meta.get("outcome_counts")
+    if version is None:
+        if any(k.startswith("outcomes.") for k in arrays):
+            raise CheckpointError(f"{path}: outcome arrays without meta 'outcome_counts'")
+        return None
+    if version != OUTCOME_FORMAT:
+        raise CheckpointError(f"{path}: outcome counts format: saved {version!r}, expected "
+                              f"{OUTCOME_FORMAT}")
+    return OutcomeCounts.from_arrays(arrays, "outcomes.", where=str(path))

@@ -53,6 +53,124 @@ class ExperimentParams:
 
 
 @attrs.frozen
+class PersonChange:
+    """From the start of online episode ``episode`` on, the person lacks ``lose`` and has
+    ``gain`` (fatigue, an injury healing, a hearing aid put in)."""
+
+    episode: int
+    lose: tuple[str, ...] = ()
+    gain: tuple[str, ...] = ()
+
+
+@attrs.frozen
+class Person:
+    """The online person: the task's parameters as they really are (``None``: the same as
+    pre-training's), and changes of capability during a run."""
+
+    task_params: Any = None
+    """The online person's task parameters (``[task]`` with ``[person.task]`` over it), or
+    ``None`` when the person is the simulator's."""
+    changes: tuple[PersonChange, ...] = ()
+    """Sorted by episode."""
+
+    def schedule(self, space, combination: int) -> list[tuple[int, int]]:
+        """``[(episode, combination from then on)]`` for a person who starts as
+        ``combination``."""
+        out = []
+        c = combination
+        for ch in self.changes:
+            for name in ch.lose:
+                c &= ~(1 << space.names.index(name))
+            for name in ch.gain:
+                c |= 1 << space.names.index(name)
+            out.append((ch.episode, c))
+        return out
+
+    def final(self, space, combination: int) -> int:
+        """The combination at the end of a run that starts with ``combination``."""
+        sched = self.schedule(space, combination)
+        return sched[-1][1] if sched else combination
+
+
+PERSON_KEYS = ("task", "changes")
+CHANGE_KEYS = ("episode", "lose", "gain")
+
+
+def _person(data: Any, task: "Component | None", experiment, problems: list[str]) -> Person:
+    """Validate ``[person]``: ``task`` (a table of the task's parameters) and ``changes``
+    (an array of ``{episode, lose, gain}`` tables)."""
+    from capframe.interfaces.task import params_with_overrides
+
+    if data is None:
+        return Person()
+    if not isinstance(data, Mapping):
+        problems.append(f"person: expected a table, got {type(data).__name__}")
+        return Person()
+    for key in data:
+        if key not in PERSON_KEYS:
+            problems.append(f"person.{key}: unknown key; valid: {', '.join(PERSON_KEYS)}")
+    task_params = None
+    overrides = data.get("task", {})
+    if not isinstance(overrides, Mapping):
+        problems.append(f"person.task: expected a table of the task's parameters, got "
+                        f"{type(overrides).__name__}")
+    elif overrides and task is not None:
+        try:
+            task_params = params_with_overrides(type(task.params), task.params,
+                                                dict(overrides), "person.task")
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    changes = []
+    raw = data.get("changes", [])
+    names = task.spec.factory(task.params).capability_names if task is not None else ()
+    if not isinstance(raw, list):
+        problems.append("person.changes: expected an array of tables "
+                        "([[person.changes]] episode = ..., lose = [...], gain = [...])")
+        raw = []
+    for i, ch in enumerate(raw):
+        where = f"person.changes[{i}]"
+        if not isinstance(ch, Mapping):
+            problems.append(f"{where}: expected a table, got {type(ch).__name__}")
+            continue
+        bad = [k for k in ch if k not in CHANGE_KEYS]
+        if bad:
+            problems.append(f"{where}: unknown key(s) {bad}; valid: {', '.join(CHANGE_KEYS)}")
+        ep = ch.get("episode")
+        if not isinstance(ep, int) or isinstance(ep, bool) or ep < 0:
+            problems.append(f"{where}.episode: expected a non-negative integer (the online "
+                            f"episode from which the change holds), got {ep!r}")
+            ep = 0
+        elif experiment is not None and ep >= experiment.episodes:
+            problems.append(f"{where}.episode: {ep} is not below experiment.episodes = "
+                            f"{experiment.episodes}, so the change would never happen")
+        lists = {}
+        for key in ("lose", "gain"):
+            v = ch.get(key, [])
+            if isinstance(v, str):
+                v = [v]
+            if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+                problems.append(f"{where}.{key}: expected a list of capability names, got "
+                                f"{v!r}")
+                v = []
+            unknown = [n for n in v if names and n not in names]
+            if unknown:
+                problems.append(f"{where}.{key}: unknown capabilit{'y' if len(unknown) == 1 else 'ies'} "
+                                f"{unknown}; valid: {', '.join(names)}")
+                v = [n for n in v if n not in unknown]
+            lists[key] = tuple(v)
+        if not lists["lose"] and not lists["gain"]:
+            problems.append(f"{where}: changes nothing; give lose = [...] and/or gain = [...]")
+        both = set(lists["lose"]) & set(lists["gain"])
+        if both:
+            problems.append(f"{where}: {sorted(both)} both lost and gained")
+        changes.append(PersonChange(ep, lists["lose"], lists["gain"]))
+    episodes = [c.episode for c in changes]
+    if len(set(episodes)) != len(episodes):
+        problems.append("person.changes: two changes at the same episode; merge them")
+    return Person(task_params, tuple(sorted(changes, key=lambda c: c.episode)))
+
+
+@attrs.frozen
 class Component:
     name: str
     spec: ComponentSpec
@@ -62,6 +180,16 @@ class Component:
     weight: float = 1.0
     """Evidence sources only: tempering, the session multiplies the source's log-likelihood
     by it (``log post = log prior + sum_s w_s L_s``)."""
+
+
+def recommended_evidence() -> list[dict[str, Any]]:
+    """The ``[[evidence]]`` of a config that names none: capframe's recommended estimator,
+    outcome evidence with the policy evidence counted once per choice (see
+    docs/estimator.md). The paper's estimator is ``[[evidence]] name = "policy"`` with
+    ``variant = "paper"`` and ``repeats = "every"`` (``configs/*-paper.toml``)."""
+    return [{"name": "outcome"},
+            {"name": "policy", "repeats": "learned", "variant": "masked-combination",
+             "temperature": 3.0, "weight": 0.05}]
 
 
 FUSION_KEYS = ("enabled", "weight")
@@ -95,13 +223,15 @@ class ExperimentConfig:
     learner: Component
     capability_model: Component
     evidence: tuple[Component, ...]
+    person: Person = Person()
+    """The online person, where they differ from pre-training's simulator."""
     source: str = ""
     raw: dict = attrs.field(factory=dict)
     """The TOML as read (for the manifest)."""
 
 
 TOP_KEYS = ("seed", "experiment", "agent", "pretrain", "task", "learner", "capability_model",
-            "evidence")
+            "evidence", "person")
 
 
 def _component(registry: Registry, kind: str, table: Any, path: str, default: str | None,
@@ -169,7 +299,7 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
                          problems)
     model = _component(registry, "capability-model", data.get("capability_model"),
                        "capability_model", "joint", problems)
-    ev_tables = data.get("evidence", [{"name": "policy"}])
+    ev_tables = data.get("evidence", recommended_evidence())
     evidence = []
     if not isinstance(ev_tables, list):
         problems.append("evidence: expected an array of tables ([[evidence]] name = ...)")
@@ -204,11 +334,32 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
                     problems.append(
                         f"experiment.{field}: unknown combination {c!r}; valid: "
                         f"{', '.join(space_names.combination_names)}")
+    person = _person(data.get("person"), task, experiment, problems)
+    if task is not None:
+        problems.extend(_evidence_problems(evidence, task, learner))
     if problems:
         raise ConfigError(problems, source=source or None)
     return ExperimentConfig(seed=seed, experiment=experiment, agent=agent, pretrain=pretrain,
                             task=task, learner=learner, capability_model=model,
-                            evidence=tuple(evidence), source=source, raw=dict(data))
+                            evidence=tuple(evidence), person=person, source=source,
+                            raw=dict(data))
+
+
+def _evidence_problems(evidence, task: Component, learner) -> list[str]:
+    """What a source needs of the task, checked before anything runs: a source with
+    ``config_problems(task)`` lists what the task lacks (e.g. a transition model)."""
+    problems = []
+    probe = None
+    for i, c in enumerate(evidence):
+        if not c.enabled:
+            continue
+        check = getattr(c.spec.params, "config_problems", None)
+        if check is None:
+            continue
+        if probe is None:
+            probe = task.spec.factory(task.params)
+        problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in check(c.params, probe))
+    return problems
 
 
 def load_config(path: str | Path, registry: Registry | None = None,
@@ -251,7 +402,7 @@ def _apply_override(data: dict, dotted: str, value: Any) -> str | None:
             return f"--set {dotted}: {'.'.join(walked[:-1])} is not a table"
         if p not in node:
             if p == "evidence":
-                node[p] = [{"name": "policy"}]
+                node[p] = recommended_evidence()
             else:
                 node[p] = {}
         node = node[p]

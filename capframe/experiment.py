@@ -28,6 +28,7 @@ from capframe.bank import PolicyBank
 from capframe.checkpoint import atomic_write_bytes, sha256_file
 from capframe.config import ExperimentConfig
 from capframe.errors import CheckpointError, ConfigError
+from capframe.outcomes import OutcomeCounts, RecordingTask
 from capframe.session import Session
 
 RETURNS_HEADER = ("agent", "trial", "combination", "episode", "return")
@@ -43,6 +44,32 @@ CONTRIBUTIONS_HEADER = ("agent", "trial", "combination", "step", "source", "capa
 
 def make_task(cfg: ExperimentConfig, capabilities=None):
     return cfg.task.spec.factory(cfg.task.params, capabilities=capabilities)
+
+
+def make_person(cfg: ExperimentConfig, capabilities):
+    """The online person's task: ``[task]`` with ``[person.task]`` over it (the simulator's
+    parameters when there is none)."""
+    params = cfg.person.task_params if cfg.person.task_params is not None else cfg.task.params
+    return cfg.task.spec.factory(params, capabilities=capabilities)
+
+
+def make_session(cfg: ExperimentConfig, task, bank, *, rng=None,
+                 record_contributions: bool = False, initial_policy=None) -> Session:
+    """The estimator of ``cfg`` for one online run with ``task``: the capability model at
+    the prior, the enabled evidence sources bound to the task, the bank and the simulator
+    (pre-training's task, for sources that model each combination's person)."""
+    space = task.capability_space
+    a = cfg.agent
+    model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space,
+                                              log_prior=space.independent_log_prior(a.prior))
+    used = [c for c in cfg.evidence if c.enabled]
+    return Session.from_task(
+        task, model, [c.spec.factory(c.params) for c in used], bank=bank,
+        threshold=a.threshold, batch_length=a.batch_length, weights=[c.weight for c in used],
+        rng=rng, record_contributions=record_contributions,
+        simulator=lambda c: make_task(cfg, capabilities=c),
+        initial_policy=initial_policy if initial_policy is not None
+        else bank.initial_policy(cfg.experiment.init))
 
 
 def make_learner(cfg: ExperimentConfig, task):
@@ -77,8 +104,9 @@ def _pretrain_job(args):
     task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, slot, 0))
     learner = make_learner(cfg, task)
     rng = seeding.python_rng(cfg.seed, seeding.PRETRAIN, slot, 1)
-    pretrain_policy(task, learner, cfg.pretrain, episodes, rng)
-    return combo, learner.state_dict()
+    counts = OutcomeCounts(task.capability_space.n_combinations)
+    pretrain_policy(RecordingTask(task, counts), learner, cfg.pretrain, episodes, rng)
+    return combo, learner.state_dict(), counts
 
 
 def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
@@ -93,7 +121,11 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     rand_eps = p.random_episodes or p.episodes * n
     jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
-    results = dict(_map(_pretrain_job, jobs, workers))
+    done = _map(_pretrain_job, jobs, workers)
+    results = {combo: state for combo, state, _ in done}
+    outcomes = OutcomeCounts(n)
+    for combo, _, counts in sorted(done, key=lambda d: n if d[0] is None else d[0]):
+        outcomes.merge(counts)  # what every simulated person did, whichever policy acted
 
     def learner_from(state):
         lr = make_learner(cfg, probe)
@@ -105,7 +137,7 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     meta = bank_meta(cfg)
     meta.update(pretrain=attrs.asdict(p), seed=cfg.seed,
                 greedy_returns=bank_quality(cfg, space, policies, random_policy))
-    return PolicyBank(space, probe.action_names, policies, random_policy, meta)
+    return PolicyBank(space, probe.action_names, policies, random_policy, meta, outcomes)
 
 
 def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes: int = 100
@@ -155,28 +187,24 @@ def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int,
     as ``agent -> [(step, source, capability, before, alone, after)]``."""
     space = bank.space
     results = {}
+    schedule = cfg.person.schedule(space, combo)
     for agent in cfg.experiment.agents:
         agent_idx = AGENTS.index(agent)
-        task = make_task(cfg, capabilities=combo)
+        task = make_person(cfg, combo)
         # the same person and world stream for every agent (common random numbers)
         task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.ENVIRONMENT, trial, combo))
         learner = bank.initial_policy(cfg.experiment.init)
         rng = seeding.python_rng(cfg.seed, seeding.AGENT, trial, combo, agent_idx)
         session = None
         if agent != "rl":
-            a = cfg.agent
-            log_prior = space.independent_log_prior(a.prior)
-            model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space,
-                                                      log_prior=log_prior)
-            used = [c for c in cfg.evidence if c.enabled]
-            sources = [c.spec.factory(c.params) for c in used]
-            session = Session.from_task(
-                task, model, sources, bank=bank, threshold=a.threshold,
-                batch_length=a.batch_length, weights=[c.weight for c in used],
+            session = make_session(
+                cfg, task, bank,
                 rng=seeding.numpy_rng(cfg.seed, seeding.EVIDENCE, trial, combo, agent_idx),
-                record_contributions=contributions is not None)
+                record_contributions=contributions is not None, initial_policy=learner.copy())
+            sources = session.sources
         res = run_online(task, learner, session, bank, cfg.agent, cfg.experiment.episodes, rng,
-                         guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every)
+                         guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every,
+                         changes=schedule)
         results[agent] = (res.returns, res.estimates)
         if contributions is not None and session is not None:
             # the updates estimates.csv records: every record_every-th (1-based)
@@ -308,6 +336,10 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     if resume and bank_state.is_file() and bank_state.read_text().strip() != bank_digest:
         raise ConfigError(f"--resume: {out} was started with another policy bank than "
                           f"{bank_file}; pass the same --bank (or none) as the first run")
+    if any(a != "rl" for a in cfg.experiment.agents):
+        # a source that cannot bind to this task and bank (a model it lacks) fails here,
+        # before any job runs
+        make_session(cfg, make_person(cfg, combinations(cfg, bank.space)[0]), bank)
     # only now, with config and bank known good, does the folder become a run
     parts.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(state_file, digest.encode())

@@ -23,6 +23,23 @@ from capframe.errors import ConfigError, EvidenceError
 from capframe.interfaces import CapabilityModel, EvidenceBatch, EvidenceContext, EvidenceSource
 
 
+def _reads(source: EvidenceSource) -> frozenset[str]:
+    """What ``source`` declares it reads (``reads``, and the older ``uses_extras``)."""
+    from capframe.interfaces.evidence import READS
+
+    declared = getattr(source, "reads", frozenset())
+    if isinstance(declared, str):
+        declared = (declared,)
+    declared = frozenset(declared)
+    unknown = declared - set(READS)
+    if unknown:
+        raise ConfigError(f"evidence source {getattr(source, 'name', type(source).__name__)!r}"
+                          f" declares reads {sorted(unknown)}; valid: {', '.join(READS)}")
+    if getattr(source, "uses_extras", False):
+        declared |= {"extras"}
+    return declared
+
+
 class Session:
     """Capability estimation alongside any learner."""
 
@@ -52,8 +69,17 @@ class Session:
         self.weights = weights
         """Tempering per source: ``log post = log prior + sum_s w_s L_s``."""
         self._weighted = any(w != 1.0 for w in weights)
-        self.wants_extras = any(getattr(src, "uses_extras", False) for src in self.sources)
+        self._reads = [_reads(src) for src in self.sources]
+        self._informative = [src.informativeness for src in self.sources
+                             if callable(getattr(src, "informativeness", None))]
+        self.wants_extras = any("extras" in r for r in self._reads)
         """Whether a source reads ``batch.extras`` (then pass the task's cues to observe)."""
+        self.wants_outcomes = any("outcomes" in r for r in self._reads)
+        """Whether a source reads what followed each action (then pass ``next_observation``,
+        ``reward``, ``terminated`` and ``truncated`` to :meth:`observe`)."""
+        self.wants_exploratory = any("exploratory" in r for r in self._reads)
+        """Whether a source reads exploratory steps too: then every step is recorded and a
+        batch completes after ``l`` steps; otherwise after ``l`` non-exploratory pairs."""
         self.threshold = float(threshold)
         self.batch_length = batch_length
         self.record_contributions = record_contributions
@@ -66,8 +92,17 @@ class Session:
         self._actions: list[int] = []
         self._enabled: list = []
         self._extras: list = []
+        self._next: list = []
+        self._rewards: list[float] = []
+        self._terminated: list[bool] = []
+        self._truncated: list[bool] = []
+        self._explored: list[bool] = []
+        self._pending_greedy = 0
         self.n_evidence = 0
         """Non-exploratory pairs used as evidence so far (Alg. 1's ``j``)."""
+        self.n_steps = 0
+        """Steps recorded so far (with a source that reads exploratory steps: every step;
+        otherwise equal to :attr:`n_evidence`)."""
         self.n_updates = 0
         self.contributions: list[dict[str, Any]] = []
         """With ``record_contributions``: per update and source, ``step``, ``source``, its
@@ -80,12 +115,16 @@ class Session:
 
     @classmethod
     def from_task(cls, task, model: CapabilityModel, sources: Sequence[EvidenceSource] = (),
-                  *, bank=None, rng=None, **kwargs) -> "Session":
+                  *, bank=None, rng=None, simulator=None, initial_policy=None,
+                  **kwargs) -> "Session":
         """A session for ``task``'s spaces; ``rng`` (a numpy Generator) reaches the sources
-        as ``context.rng``."""
+        as ``context.rng``, ``simulator`` (``combination -> Task``, pre-training's
+        simulated person) as ``context.simulator``, ``initial_policy`` (the learner's
+        starting values, a copy) as ``context.initial_policy``."""
         ctx = EvidenceContext(capability_space=task.capability_space,
                               n_actions=task.action_space.n, bank=bank, task=task,
-                              requirements=task.requirement_matrix, rng=rng)
+                              requirements=task.requirement_matrix, rng=rng,
+                              simulator=simulator, initial_policy=initial_policy)
         return cls(task.capability_space, task.requirement_matrix, model, sources,
                    context=ctx, **kwargs)
 
@@ -119,15 +158,39 @@ class Session:
     def marginal_dict(self) -> dict[str, float]:
         return dict(zip(self.space.names, (float(m) for m in self._marginals)))
 
+    def informativeness(self, state, action: int) -> float:
+        """How much trying ``action`` in ``state`` can tell about the person: the largest
+        ``informativeness(state, action)`` among the sources that define it (the outcome
+        source: how much the simulated persons' outcomes differ there), 1 when none does."""
+        values = [f(state, action) for f in self._informative]
+        return max(values) if values else 1.0
+
     # -- evidence -------------------------------------------------------------------------
     def observe(self, observation, action: int, exploratory: bool,
-                enabled: Sequence[int] | np.ndarray | None = None, extra: Any = None) -> bool:
-        """Record one step (Alg. 1 lines 4-13). Exploratory actions are ignored. ``enabled``:
-        the actions enabled at choice time (indices or a bool mask; default: the current
-        mask; copied, so the caller may reuse its list). Returns True when this pair
-        completed a batch and the posterior was updated."""
-        if exploratory:
+                enabled: Sequence[int] | np.ndarray | None = None, extra: Any = None, *,
+                next_observation: Any = None, reward: float | None = None,
+                terminated: bool = False, truncated: bool = False) -> bool:
+        """Record one step (Alg. 1 lines 4-13). ``enabled``: the actions enabled at choice
+        time (indices or a bool mask; default: the current mask; copied, so the caller may
+        reuse its list). With a source that reads outcomes (:attr:`wants_outcomes`), pass
+        what followed: ``next_observation``, ``reward``, ``terminated``, ``truncated``.
+        Exploratory steps are dropped unless a source reads them
+        (:attr:`wants_exploratory`). Returns True when this step completed a batch and the
+        posterior was updated."""
+        if exploratory and not self.wants_exploratory:
             return False
+        if self.wants_outcomes:
+            if next_observation is None or reward is None:
+                names = [getattr(s, "name", type(s).__name__)
+                         for s, r in zip(self.sources, self._reads) if "outcomes" in r]
+                raise EvidenceError(
+                    f"evidence source(s) {names} read what followed each action: call "
+                    "observe(..., next_observation=..., reward=..., terminated=..., "
+                    "truncated=...)")
+            self._next.append(next_observation)
+            self._rewards.append(reward)
+            self._terminated.append(terminated)
+            self._truncated.append(truncated)
         self._obs.append(observation)
         self._actions.append(action)
         if enabled is None or enabled is self.enabled_actions:
@@ -135,8 +198,13 @@ class Session:
         else:
             self._enabled.append(self._as_row(enabled))
         self._extras.append(extra)
-        self.n_evidence += 1
-        if len(self._actions) >= self.batch_length:
+        self._explored.append(bool(exploratory))
+        self.n_steps += 1
+        if not exploratory:
+            self.n_evidence += 1
+            self._pending_greedy += 1
+        pending = len(self._actions) if self.wants_exploratory else self._pending_greedy
+        if pending >= self.batch_length:
             self.flush()
             return True
         return False
@@ -172,14 +240,34 @@ class Session:
         """Score the pending pairs now (even if fewer than ``l``) and update."""
         if not self._actions:
             return
+        explored = np.array(self._explored, dtype=bool) if self.wants_exploratory else None
+        outcomes = {}
+        if self.wants_outcomes:
+            outcomes = dict(next_observations=tuple(self._next),
+                            rewards=np.array(self._rewards, dtype=np.float64),
+                            terminated=np.array(self._terminated, dtype=bool),
+                            truncated=np.array(self._truncated, dtype=bool))
         batch = EvidenceBatch(self._obs, np.array(self._actions, dtype=np.intp),
-                              self._mask_rows(), self.n_evidence - len(self._actions),
-                              self._extras)
+                              self._mask_rows(), self.n_evidence - self._pending_greedy,
+                              self._extras, exploratory=explored, **outcomes)
         self._obs, self._actions, self._enabled, self._extras = [], [], [], []
+        self._next, self._rewards, self._terminated, self._truncated = [], [], [], []
+        self._explored = []
+        self._pending_greedy = 0
+        greedy = None
         total = np.zeros(self.space.n_combinations)
         parts = []
         for i, src in enumerate(self.sources):
-            ll = np.asarray(src.log_likelihood(batch), dtype=np.float64)
+            if "exploratory" in self._reads[i]:
+                view = batch
+            else:  # Alg. 1: the non-exploratory pairs only
+                if greedy is None:
+                    greedy = batch.greedy()
+                view = greedy
+            if len(view) == 0:  # nothing this source reads: no evidence from it
+                parts.append((src, np.zeros(self.space.n_combinations)))
+                continue
+            ll = np.asarray(src.log_likelihood(view), dtype=np.float64)
             self._check(ll, getattr(src, "name", type(src).__name__))
             if self._weighted and self.weights[i] != 1.0:
                 ll = self.weights[i] * ll

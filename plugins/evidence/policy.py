@@ -44,6 +44,7 @@ from capframe.validators import non_negative, one_of, open_unit_interval, positi
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
 VARIANTS = ("paper", "renormalised", "masked-combination")
+REPEATS = ("every", "once", "learned")
 
 
 @attrs.frozen
@@ -61,6 +62,20 @@ class PolicyEvidenceParams:
     greedy."""
     variant: str = attrs.field(default="paper", validator=one_of(VARIANTS))
     """``paper``, ``renormalised`` or ``masked-combination`` (see the module docstring)."""
+    repeats: str = attrs.field(default="every", validator=one_of(REPEATS))
+    """``every`` (default, the paper's Eq. 4): every non-exploratory pair counts. ``once``:
+    a greedy choice counts when the learner makes it in a state
+    for the first time, and again only after its choice there has changed. The learner's
+    greedy action is a function of its table, so fifty visits to a state with the same
+    choice are one observation, not fifty independent ones. ``learned`` (the recommended
+    estimator's): only a choice the learner has *learned*
+    from this person counts, one that differs from the choice of the policy it started from
+    (``context.initial_policy``) among the same enabled actions, and once per change; it is
+    scored as a preference, ``P(a over a0 | s, c) = (1 - epsilon) sigmoid((Q*(s, a | c) -
+    Q*(s, a0 | c)) / temperature) + epsilon / 2``, with ``a0`` the inherited choice, under
+    the ``variant``'s combination (``masked-combination``: ``c & E``). A choice kept from
+    the initial policy says nothing about the person, however often it is made. Needs
+    hashable observations (state indices)."""
     min_state_visits: int = attrs.field(default=0, validator=non_negative)
     """Score a pair only where every pre-trained policy was updated at least this many
     times in that state (policies that record ``visits`` per discrete state, as tabular-q
@@ -101,6 +116,7 @@ class PolicyEvidence(EvidenceSource):
         self.params = params or PolicyEvidenceParams()
         self._tables: dict[bytes, np.ndarray] = {}
         self._reliable_states: np.ndarray | None = None
+        self._last: dict = {}
 
     def bind(self, context) -> None:
         if context.bank is None:
@@ -108,6 +124,21 @@ class PolicyEvidence(EvidenceSource):
         super().bind(context)
         self._tables = {}
         self._reliable_states = None
+        self._last: dict = {}
+
+    def _new_choices(self, batch: EvidenceBatch) -> EvidenceBatch | None:
+        """``repeats = once``: the pairs whose action differs from the last one counted in
+        their state (None: no such pair)."""
+        last = self._last
+        keep = []
+        for i, (s, a) in enumerate(zip(batch.observations, batch.actions.tolist())):
+            key = int(s) if isinstance(s, (int, np.integer)) else s
+            if last.get(key) != a:
+                last[key] = a
+                keep.append(i)
+        if not keep:
+            return None
+        return batch if len(keep) == len(batch) else batch.subset(keep)
 
     def _table(self, mask: np.ndarray | None) -> np.ndarray | None:
         """For a tabular bank: ``log pi*`` for every state under one action mask, cached
@@ -143,8 +174,49 @@ class PolicyEvidence(EvidenceSource):
         blocked = req.any(axis=0) & ~(req & mask[:, None]).any(axis=0)
         return sum(1 << j for j, b in enumerate(blocked) if not b)
 
+    def _learned(self, batch: EvidenceBatch) -> np.ndarray:
+        """``repeats = learned`` (see :class:`PolicyEvidenceParams`)."""
+        init = self.context.initial_policy
+        bank = self.context.bank
+        n_comb = bank.space.n_combinations
+        if init is None:
+            raise ConfigError("policy evidence repeats = \"learned\" needs the learner's "
+                              "initial policy (EvidenceContext.initial_policy; "
+                              "Session.from_task(..., initial_policy=...))")
+        last = self._last
+        rows, refs = [], []
+        for i, (s, a) in enumerate(zip(batch.observations, batch.actions.tolist())):
+            key = int(s) if isinstance(s, (int, np.integer)) else s
+            if last.get(key) == a:
+                continue
+            last[key] = a
+            a0 = init.greedy_action(s, np.flatnonzero(batch.enabled[i]).tolist())
+            if a0 != a:
+                rows.append(i)
+                refs.append(a0)
+        if not rows:
+            return np.zeros(n_comb)
+        obs = [batch.observations[i] for i in rows]
+        q = bank.values(obs)  # (C, r, A)
+        r = np.arange(len(rows))
+        acts = batch.actions[rows]
+        diff = (q[:, r, acts] - q[:, r, np.array(refs)]) / self.params.temperature
+        eps = self.params.epsilon
+        ll = np.log((1.0 - eps) / (1.0 + np.exp(-diff)) + eps / 2.0)  # (C, r)
+        if self.params.variant == "masked-combination":
+            avail = np.array([self._available(batch.enabled[i]) for i in rows])
+            idx = np.arange(n_comb)[:, None] & avail[None, :]
+            ll = ll[idx, r[None, :]]
+        return ll.sum(axis=1)
+
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         p = self.params
+        if p.repeats == "learned":
+            return self._learned(batch)
+        if p.repeats == "once":
+            batch = self._new_choices(batch)
+            if batch is None:
+                return np.zeros(self.context.bank.space.n_combinations)
         if p.variant == "paper" and p.min_state_visits == 0:
             table = self._table(None)
             if table is not None:  # the hot path: one gather and a sum

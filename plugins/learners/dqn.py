@@ -99,10 +99,11 @@ import attrs
 import numpy as np
 
 import capframe
-from capframe.bank import PolicyBank
+from capframe.bank import PolicyBank, add_outcomes, read_outcomes
 from capframe.checkpoint import load_arrays, save_arrays
 from capframe.errors import CheckpointError, ConfigError
 from capframe.interfaces import Learner
+from capframe.outcomes import OutcomeCounts, RecordingTask
 from capframe.registry import ComponentSpec
 from capframe.validators import (
     at_least_one,
@@ -774,11 +775,11 @@ class ConditionedBank(PolicyBank):
     pass for every combination."""
 
     def __init__(self, space, action_names, master: DQN, n_states: int,
-                 meta: dict[str, Any] | None = None):
+                 meta: dict[str, Any] | None = None, outcomes=None):
         self.master, self.n_states = master, n_states
         slots = space.n_combinations
         super().__init__(space, action_names, [view(master, c, n_states) for c in range(slots)],
-                         view(master, slots, n_states), meta)
+                         view(master, slots, n_states), meta, outcomes)
 
     def values(self, observations: Sequence) -> np.ndarray:
         obs = np.asarray(observations, dtype=np.intp)
@@ -790,8 +791,9 @@ class ConditionedBank(PolicyBank):
         meta = dict(self.meta)
         meta.update(capabilities=list(self.space.names), actions=list(self.action_names),
                     learner="DQN", bank="conditioned")
-        return save_arrays(path, {f"conditioned.{k}": v for k, v in
-                                  self.master.state_dict().items()}, meta)
+        arrays = {f"conditioned.{k}": v for k, v in self.master.state_dict().items()}
+        add_outcomes(arrays, meta, self.outcomes)
+        return save_arrays(path, arrays, meta)
 
     @classmethod
     def load_for(cls, path, space, action_names, params: DQNParams, task,
@@ -800,10 +802,12 @@ class ConditionedBank(PolicyBank):
                     "learner": "DQN", "bank": "conditioned"}
         expected.update(expected_meta or {})
         arrays, meta = load_arrays(path, expected_meta=expected)
+        outcomes = read_outcomes(arrays, meta, path)
         master, n = conditioned_master(params, task)
-        state = {k.removeprefix("conditioned."): v for k, v in arrays.items()}
+        state = {k.removeprefix("conditioned."): v for k, v in arrays.items()
+                 if k.startswith("conditioned.")}
         master.load_state_dict(state)
-        return cls(space, action_names, master, n, meta)
+        return cls(space, action_names, master, n, meta, outcomes)
 
 
 class _ConditionedTask:
@@ -847,14 +851,16 @@ class ConditionedBankBuilder:
         episodes = cfg.pretrain.random_episodes or cfg.pretrain.episodes * n_comb
         task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, n_comb, 0))
         master, n = conditioned_master(cfg.learner.params, task)
-        adapter = _ConditionedTask(task, cfg.learner.params.unknown_fraction,
+        outcomes = OutcomeCounts(n_comb)
+        adapter = _ConditionedTask(RecordingTask(task, outcomes),
+                                   cfg.learner.params.unknown_fraction,
                                    seeding.python_rng(cfg.seed, seeding.PRETRAIN, n_comb, 2))
         pretrain_policy(adapter, master, cfg.pretrain, episodes,
                         seeding.python_rng(cfg.seed, seeding.PRETRAIN, n_comb, 1))
         meta = bank_meta(cfg)
         meta.update(pretrain=attrs.asdict(cfg.pretrain), seed=cfg.seed,
                     pretrain_env_steps=master.steps)
-        bank = ConditionedBank(space, task.action_names, master, n, meta)
+        bank = ConditionedBank(space, task.action_names, master, n, meta, outcomes)
         bank.meta["greedy_returns"] = bank_quality(cfg, space, bank.policies, bank.random_policy)
         return bank
 

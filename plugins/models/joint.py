@@ -30,6 +30,11 @@ def _forgetting(instance, attribute, value):
         raise ValueError(f"forgetting must lie in [0, 1), got {value!r}")
 
 
+def _change_rate(instance, attribute, value):
+    if not 0.0 <= value < 0.5:
+        raise ValueError(f"change_rate must lie in [0, 0.5), got {value!r}")
+
+
 @attrs.frozen
 class JointParams:
     """Parameters of the exact joint model (the prior comes from the agent's ``prior``)."""
@@ -40,20 +45,34 @@ class JointParams:
     0 (default) is the paper's exact Bayes. With f > 0 old evidence fades, so an estimate
     made while the learner was still adapting can recover; the posterior's confidence is
     bounded by about ``1/f`` batches of evidence."""
+    change_rate: float = attrs.field(default=1e-4, validator=_change_rate)
+    """The person may change (fatigue, an injury, a hearing aid put in): before each update
+    every capability flips independently with this probability (the prediction step of a
+    hidden Markov model over combinations; a combination the prior rules out stays ruled
+    out). The estimate then follows a person who loses or gains a capability mid-run, and a
+    capability nothing has tested for a long time drifts back towards uncertain, which is
+    where probing (``agent.probe``) tests it again. 0: a person who never changes (the
+    paper's exact Bayes)."""
 
 
 class JointCapabilityModel(CapabilityModel):
     """Exact posterior over combinations. ``O(2**k)`` per update; fine to ``k = 16``."""
 
     def __init__(self, space: CapabilitySpace, log_prior: np.ndarray | None = None,
-                 forgetting: float = 0.0):
+                 forgetting: float = 0.0, change_rate: float = 0.0):
         if not 0.0 <= forgetting < 1.0:
             raise EvidenceError(f"forgetting must lie in [0, 1), got {forgetting!r}")
+        if not 0.0 <= change_rate < 0.5:
+            raise EvidenceError(f"change_rate must lie in [0, 0.5), got {change_rate!r}")
         self.forgetting = float(forgetting)
+        self.change_rate = float(change_rate)
+        idx = np.arange(space.n_combinations)
+        self._flips = [idx ^ (1 << j) for j in range(space.k)]
         self.space = space
         self._prior = self._normalise(self._check_prior(log_prior))
         self._log = self._prior.copy()
         self._any_ruled_out = bool(np.isneginf(self._log).any())
+        self._prior_ruled_out = np.isneginf(self._prior) if self._any_ruled_out else None
         self._small = space.n_combinations <= 64
         self._log_list = self._log.tolist()
         self._prior_list = self._prior.tolist()
@@ -79,6 +98,8 @@ class JointCapabilityModel(CapabilityModel):
         if log_prior is not None:
             self._prior = self._normalise(self._check_prior(log_prior))
         self._log = self._prior.copy()
+        self._prior_ruled_out = np.isneginf(self._prior) if np.isneginf(self._prior).any() \
+            else None
         self._any_ruled_out = bool(np.isneginf(self._log).any())
         self._log_list = self._log.tolist()
         self._prior_list = self._prior.tolist()
@@ -111,8 +132,20 @@ class JointCapabilityModel(CapabilityModel):
         self._marg = None
         return True
 
+    def _predict(self, base: np.ndarray) -> np.ndarray:
+        """The change step: each capability flips with ``change_rate``, independently;
+        combinations the prior rules out stay ruled out."""
+        h = self.change_rate
+        p = np.exp(base - base.max())
+        for flip in self._flips:
+            p = (1.0 - h) * p + h * p[flip]
+        if self._prior_ruled_out is not None:
+            p[self._prior_ruled_out] = 0.0
+        with np.errstate(divide="ignore"):
+            return np.log(p)
+
     def update(self, log_likelihood: np.ndarray) -> None:
-        if self._small and isinstance(log_likelihood, np.ndarray) and \
+        if self._small and not self.change_rate and isinstance(log_likelihood, np.ndarray) and \
                 log_likelihood.shape == self._log.shape:
             if self._update_small(log_likelihood.tolist()):
                 return
@@ -132,6 +165,8 @@ class JointCapabilityModel(CapabilityModel):
             if finite.any():
                 ll = ll - ll[finite].max()
         base = self._log
+        if self.change_rate > 0.0:
+            base = self._predict(base)
         if self.forgetting > 0.0:
             # fade towards the prior; -inf entries (ruled out) stay ruled out
             if self._any_ruled_out:
@@ -163,7 +198,8 @@ class JointCapabilityModel(CapabilityModel):
 
 
 def _factory(params: JointParams, space: CapabilitySpace, log_prior=None) -> JointCapabilityModel:
-    return JointCapabilityModel(space, log_prior, forgetting=params.forgetting)
+    return JointCapabilityModel(space, log_prior, forgetting=params.forgetting,
+                                change_rate=params.change_rate)
 
 
 @capframe.hookimpl

@@ -1,0 +1,133 @@
+"""What the simulated persons did: counts of transitions per capability combination.
+
+Pre-training runs every combination's simulated person through thousands of episodes. What
+followed each action there is the robot's best knowledge of ``P_c(s', r, done | s, a)`` for
+a task that declares no model (:meth:`~capframe.interfaces.Task.transition_model`), and the
+outcome evidence source (``outcome``) compares the online person's transitions with it.
+
+:class:`OutcomeCounts` holds ``count[c, s, a, s', r, terminated]`` sparsely;
+:class:`RecordingTask` wraps a task during pre-training and counts every step under the
+combination of the episode's person (``task.combination``), whatever learner acts, so the
+counts do not depend on which learner the bank holds. They travel inside the bank file
+(``outcomes.*`` arrays, meta ``outcome_counts``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from capframe.errors import CheckpointError
+
+FORMAT = 1
+"""Version of the arrays written by :meth:`OutcomeCounts.arrays` (bank meta
+``outcome_counts``)."""
+
+
+class OutcomeCounts:
+    """Sparse transition counts ``(c, s, a, s', r, terminated) -> n``."""
+
+    def __init__(self, n_combinations: int):
+        if n_combinations < 1:
+            raise ValueError(f"need at least one combination, got {n_combinations}")
+        self.n_combinations = int(n_combinations)
+        self.counts: dict[tuple, int] = {}
+
+    def record(self, combination: int, state: int, action: int, next_state: int,
+               reward: float, terminated: bool) -> None:
+        key = (combination, state, action, next_state, reward, terminated)
+        c = self.counts
+        c[key] = c.get(key, 0) + 1
+
+    def merge(self, other: "OutcomeCounts") -> "OutcomeCounts":
+        if other.n_combinations != self.n_combinations:
+            raise ValueError(f"cannot merge counts over {other.n_combinations} combinations "
+                             f"into counts over {self.n_combinations}")
+        c = self.counts
+        for key, n in other.counts.items():
+            c[key] = c.get(key, 0) + n
+        return self
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    # -- files ------------------------------------------------------------------------------
+    def arrays(self, prefix: str = "outcomes.") -> dict[str, np.ndarray]:
+        """Plain numpy arrays (no pickle) for a checkpoint: ``keys`` ``(n, 5)`` int64 (c, s, a,
+        s', terminated), ``rewards`` float64, ``counts`` int64, sorted by key."""
+        items = sorted(self.counts.items())
+        keys = np.array([(c, s, a, s2, int(t)) for (c, s, a, s2, _r, t), _ in items],
+                        dtype=np.int64).reshape(-1, 5)
+        rewards = np.array([k[4] for k, _ in items], dtype=np.float64)
+        counts = np.array([n for _, n in items], dtype=np.int64)
+        return {f"{prefix}keys": keys, f"{prefix}rewards": rewards, f"{prefix}counts": counts,
+                f"{prefix}n_combinations": np.array([self.n_combinations], dtype=np.int64)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "outcomes.",
+                    where: str = "bank") -> "OutcomeCounts":
+        """The inverse of :meth:`arrays`; raises :class:`CheckpointError` naming what is
+        wrong (missing array, shape, dtype, negative count, combination out of range)."""
+        names = ("keys", "rewards", "counts", "n_combinations")
+        missing = [n for n in names if prefix + n not in arrays]
+        if missing:
+            raise CheckpointError(f"{where}: outcome counts lack array(s) "
+                                  f"{[prefix + n for n in missing]}")
+        keys, rewards, counts, ncomb = (np.asarray(arrays[prefix + n]) for n in names)
+        for name, arr, kind in (("keys", keys, "i"), ("rewards", rewards, "f"),
+                                ("counts", counts, "i"), ("n_combinations", ncomb, "i")):
+            if arr.dtype.kind != kind:
+                raise CheckpointError(f"{where}: outcome {name} have dtype {arr.dtype}, "
+                                      f"expected {'an integer' if kind == 'i' else 'a float'} "
+                                      "type")
+        if keys.ndim != 2 or keys.shape[1] != 5 or rewards.shape != (len(keys),) or \
+                counts.shape != (len(keys),) or ncomb.shape != (1,):
+            raise CheckpointError(f"{where}: outcome arrays have shapes keys {keys.shape}, "
+                                  f"rewards {rewards.shape}, counts {counts.shape}, "
+                                  f"n_combinations {ncomb.shape}; expected (n, 5), (n,), (n,), "
+                                  "(1,)")
+        n_comb = int(ncomb[0])
+        if n_comb < 1 or (len(keys) and (keys[:, 0].min() < 0 or keys[:, 0].max() >= n_comb)):
+            raise CheckpointError(f"{where}: outcome counts name combinations outside "
+                                  f"0..{n_comb - 1}")
+        if len(keys) and ((counts <= 0).any() or (keys[:, 1:4] < 0).any() or
+                          not np.isfinite(rewards).all() or
+                          not np.isin(keys[:, 4], (0, 1)).all()):
+            raise CheckpointError(f"{where}: outcome counts must be positive, with "
+                                  "non-negative state and action indices, finite rewards and "
+                                  "terminated flags 0 or 1")
+        out = cls(n_comb)
+        out.counts = {(int(c), int(s), int(a), int(s2), float(r), bool(t)): int(n)
+                      for (c, s, a, s2, t), r, n in zip(keys.tolist(), rewards.tolist(),
+                                                        counts.tolist())}
+        return out
+
+
+class RecordingTask:
+    """A task whose ``step_index`` also counts the transition into ``counts`` under the
+    current episode's combination. Everything else is the wrapped task's (attribute access
+    is forwarded), so any pre-training loop runs on it unchanged."""
+
+    def __init__(self, task: Any, counts: OutcomeCounts):
+        self._task = task
+        self._counts = counts
+        self._state = -1
+
+    def __getattr__(self, name):
+        return getattr(self._task, name)
+
+    def reset_index(self, **kwargs) -> int:
+        self._state = s = self._task.reset_index(**kwargs)
+        return s
+
+    def step_index(self, action: int):
+        s2, r, terminated, truncated = self._task.step_index(action)
+        self._counts.record(self._task.combination, self._state, int(action), s2, float(r),
+                            bool(terminated))
+        self._state = s2
+        return s2, r, terminated, truncated

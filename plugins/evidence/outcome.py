@@ -1,0 +1,346 @@
+r"""Outcome evidence: what followed each action, compared with what each combination's
+simulated person does.
+
+The paper's Eq. 2 keeps the transition term ``P(s_i | s_{i-1}, a_i, c)``; its Eq. 3 drops
+it as if capabilities did not change what happens. In every task here they do: a person who
+can open, opens when asked; a slow person falls behind after a fast move. This source puts
+the term back, for every step, exploratory ones included (Alg. 1 drops exploratory
+*choices*; what followed them is untainted evidence)::
+
+    L[c] = sum_steps log P_c(o_i | s_i, a_i)        o = (s', r, terminated)
+
+**Where P_c comes from** (``model``):
+
+* ``task``: the task's own :meth:`~capframe.interfaces.Task.transition_model` for each
+  combination's simulated person (the parameters pre-training used), as ``strength``
+  pseudo-observations per ``(s, a)``. The outcome is ``(s', terminated)``: the model gives
+  expected rewards, not their distribution.
+* ``counts``: what the simulated persons did in pre-training (the bank records every
+  transition of every combination, :mod:`capframe.outcomes`, whatever learner it holds).
+  The outcome is ``(s', r, terminated)`` (``reward = false``: ``(s', terminated)``).
+* ``auto`` (default): ``task`` when the task declares a model, else ``counts``.
+
+**The predictive** is a Dirichlet-multinomial per ``(s, a)`` and combination, with a prior
+shared across combinations (the pooled counts), and updated by the online person's own
+outcomes so far at that ``(s, a)``:
+
+.. code-block:: text
+
+    pool(o)  = M(o) / (M + beta)          (novel o: beta / (M + beta))   M: all combinations
+    DM_c(o)  = (N_c(o) + n(o) + alpha pool(o)) / (N_c + n + alpha)       n: online, this (s, a)
+    P_c(o)   = (1 - lapse) DM_c(o) + lapse pool(o)
+
+* A rarely seen ``(s, a)`` gives little evidence: with few counts every combination's
+  predictive is close to the shared pool.
+* Folding in the online outcomes (``adapt``, default on) makes ``L`` the exact sequential
+  marginal likelihood of the online data under each hypothesis. Repeating an ``(s, a)``
+  where the combinations differ only by the sampling noise of their counts then adds a
+  bounded amount of evidence instead of the same biased log-ratio at every visit (which
+  grows without bound over a long run), and a person whose rates differ from the
+  simulator's (more refusals, more slow steps) moves every hypothesis's predictive towards
+  what they really do.
+* ``lapse`` mixes in the pool, so one outcome can move the log-odds by at most about
+  ``log(1 / lapse)`` and an outcome no simulated person produced (probability 0 under every
+  combination) is *smoothed*: it has the same probability under every combination that
+  never showed it, and the posterior never empties.
+
+The source needs discrete state indices (the task's ``n_discrete_states``; every learner
+in capframe acts on them): a task without them is refused at configuration time.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import attrs
+import numpy as np
+
+import capframe
+from capframe.errors import ConfigError
+from capframe.interfaces import EvidenceBatch, EvidenceSource
+from capframe.registry import ComponentSpec
+from capframe.validators import one_of, positive
+
+MODELS = ("auto", "task", "counts")
+
+
+def _lapse(instance, attribute, value):
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"lapse must lie in (0, 1), got {value!r}")
+
+
+@attrs.frozen
+class OutcomeEvidenceParams:
+    """Where the outcome model comes from, and its Dirichlet prior."""
+
+    model: str = attrs.field(default="auto", validator=one_of(MODELS))
+    """``task`` (the task's transition model), ``counts`` (pre-training counts) or ``auto``
+    (``task`` when the task declares a model, else ``counts``)."""
+    alpha: float = attrs.field(default=1.0, validator=positive)
+    """Strength of the shared prior in each combination's Dirichlet (pseudo-observations)."""
+    beta: float = attrs.field(default=1.0, validator=positive)
+    """Pseudo-observations of an outcome never seen in pre-training, in the shared pool."""
+    lapse: float = attrs.field(default=0.05, validator=_lapse)
+    """Weight of the shared pool mixed into every combination's predictive: bounds what one
+    outcome can do, and smooths outcomes no simulated person produced."""
+    strength: float = attrs.field(default=100.0, validator=positive)
+    """``model = task`` only: pseudo-observations per ``(s, a)`` the model stands for."""
+    adapt: bool = True
+    """Update each ``(s, a)``'s predictive with the online outcomes seen there (the
+    sequential marginal likelihood; see the module docstring)."""
+    reward: bool = True
+    """``model = counts`` only: the reward is part of the outcome."""
+
+    def config_problems(self, task) -> list[str]:
+        """What this configuration needs of ``task`` and it lacks (checked before anything
+        runs)."""
+        problems = []
+        if not getattr(task, "n_discrete_states", 0):
+            problems.append(f"outcome evidence needs a task with discrete state indices "
+                            f"(n_discrete_states > 0); {type(task).__name__} has none")
+        if self.model == "task" and not _declares_model(task):
+            problems.append(f"model = \"task\" needs the task's transition_model(); "
+                            f"{type(task).__name__} declares none (use \"counts\" or \"auto\")")
+        return problems
+
+
+class OutcomeTable:
+    """The model of every combination at every ``(s, a)``: ``entries[s * A + a] = (columns,
+    totals, pooled total)``, ``columns[outcome] = (counts per combination, pooled count)``."""
+
+    def __init__(self, n_combinations: int, n_actions: int, key_kind: str):
+        self.n_combinations = n_combinations
+        self.n_actions = n_actions
+        self.key_kind = key_kind
+        """``"state-reward"`` (``(s', r, terminated)``), ``"state"`` (``(s', terminated)``)
+        or ``"model"`` (``(s', False)``, or ``(-1, True)`` for every terminal step)."""
+        self.entries: dict[int, tuple[dict, list[float], float]] = {}
+
+    def key(self, next_state, reward, terminated):
+        if self.key_kind == "model":
+            return (-1, True) if terminated else (int(next_state), False)
+        if self.key_kind == "state":
+            return (int(next_state), bool(terminated))
+        return (int(next_state), float(reward), bool(terminated))
+
+    def add(self, combination: int, sa: int, key, weight: float) -> None:
+        entry = self.entries.get(sa)
+        if entry is None:
+            entry = self.entries[sa] = ({}, [0.0] * self.n_combinations, [0.0])
+        cols, totals, pooled = entry
+        col = cols.get(key)
+        if col is None:
+            col = cols[key] = ([0.0] * self.n_combinations, [0.0])
+        col[0][combination] += weight
+        col[1][0] += weight
+        totals[combination] += weight
+        pooled[0] += weight
+
+    def freeze(self) -> "OutcomeTable":
+        """Plain tuples and floats, for the hot path."""
+        self.entries = {
+            sa: ({k: (tuple(v[0]), v[1][0]) for k, v in cols.items()}, tuple(totals), pooled[0])
+            for sa, (cols, totals, pooled) in self.entries.items()}
+        return self
+
+    @classmethod
+    def from_counts(cls, counts, n_actions: int, reward: bool) -> "OutcomeTable":
+        table = cls(counts.n_combinations, n_actions, "state-reward" if reward else "state")
+        for (c, s, a, s2, r, t), n in counts.counts.items():
+            table.add(c, s * n_actions + a, table.key(s2, r, t), float(n))
+        return table.freeze()
+
+    @classmethod
+    def from_models(cls, models, n_actions: int, strength: float) -> "OutcomeTable":
+        """``models[c]``: a :class:`capframe.planning.TabularModel` per combination."""
+        table = cls(len(models), n_actions, "model")
+        for c, model in enumerate(models):
+            probs = np.asarray(model.probs, dtype=np.float64)
+            n, n_a, _ = probs.shape
+            if n_a != n_actions:
+                raise ConfigError(f"outcome evidence: the transition model has {n_a} actions, "
+                                  f"the task {n_actions}")
+            s_idx, a_idx, s2_idx = np.nonzero(probs > 0)
+            for s, a, s2 in zip(s_idx.tolist(), a_idx.tolist(), s2_idx.tolist()):
+                table.add(c, s * n_actions + a, (s2, False), strength * float(probs[s, a, s2]))
+            end = 1.0 - probs.sum(axis=2)
+            for s, a in zip(*np.nonzero(end > 1e-12)):
+                table.add(c, int(s) * n_actions + int(a), (-1, True), strength * float(end[s, a]))
+        return table.freeze()
+
+
+class OutcomeEvidence(EvidenceSource):
+    """``log P_c(s', r, done | s, a)`` for every step (see the module docstring)."""
+
+    name = "outcome"
+    reads = frozenset({"outcomes", "exploratory"})
+
+    def __init__(self, params: OutcomeEvidenceParams | None = None):
+        self.params = params or OutcomeEvidenceParams()
+        self.table: OutcomeTable | None = None
+        self._online: dict = {}
+
+    # -- binding --------------------------------------------------------------------------
+    def bind(self, context) -> None:
+        super().bind(context)
+        self.table = self._table_for(context)
+        self._online = {}
+        self._info = {}
+        self._n = context.capability_space.n_combinations
+
+    def _model_kind(self, context) -> str:
+        task = context.task
+        kind = self.params.model
+        if kind == "auto":
+            kind = "task" if task is not None and _declares_model(task) else "counts"
+        return kind
+
+    def _table_for(self, context) -> OutcomeTable:
+        task = context.task
+        if task is None or not getattr(task, "n_discrete_states", 0):
+            raise ConfigError(
+                "evidence 'outcome' needs a task with discrete state indices "
+                f"(n_discrete_states > 0); {type(task).__name__ if task else 'no task'} has "
+                "none")
+        kind = self._model_kind(context)
+        p = self.params
+        cache_key = ("outcome-table", kind, p.strength, p.reward)
+        bank = context.bank
+        cache = getattr(bank, "cache", None) if bank is not None else None
+        if cache is not None and cache_key in cache:
+            return cache[cache_key]
+        n_actions = context.n_actions
+        if kind == "task":
+            if not _declares_model(task):
+                raise ConfigError(
+                    f"evidence 'outcome' with model = \"task\" needs the task's "
+                    f"transition_model(); {type(task).__name__} declares none. Use "
+                    "model = \"counts\" (pre-training counts) or \"auto\"")
+            space = context.capability_space
+            models = []
+            for c in range(space.n_combinations):
+                sim = _simulated_person(context, c)
+                models.append(sim.transition_model())
+            table = OutcomeTable.from_models(models, n_actions, p.strength)
+        else:
+            counts = getattr(bank, "outcomes", None) if bank is not None else None
+            if counts is None:
+                where = "no policy bank" if bank is None else "a policy bank without outcome " \
+                    "counts (saved before capframe recorded them, or built by hand)"
+                raise ConfigError(
+                    f"evidence 'outcome' with model = \"counts\" needs the pre-training "
+                    f"counts of a policy bank; this session has {where}. Pre-train again "
+                    f"(capframe pretrain / run without --bank), or use model = \"task\" "
+                    f"with a task that declares transition_model()")
+            if counts.n_combinations != context.capability_space.n_combinations:
+                raise ConfigError(f"outcome counts cover {counts.n_combinations} "
+                                  f"combinations, the task "
+                                  f"{context.capability_space.n_combinations}")
+            table = OutcomeTable.from_counts(counts, n_actions, p.reward)
+        if cache is not None:
+            cache[cache_key] = table
+        return table
+
+    def informativeness(self, state, action: int) -> float:
+        """How much the simulated persons' outcomes of ``action`` in ``state`` differ: ``1 -
+        sum_o min_c P_c(o)`` under the pre-training predictives (0: every combination does
+        the same there, so trying it tells nothing; near 1: they never agree). Where the
+        agent probes a masked action (``agent.probe``), it probes where this is high."""
+        memo = self._info
+        sa = int(state) * self.table.n_actions + int(action)
+        v = memo.get(sa)
+        if v is None:
+            entry = self.table.entries.get(sa)
+            if entry is None:
+                v = 0.0
+            else:
+                cols, totals, pooled = entry
+                alpha, beta = self.params.alpha, self.params.beta
+                shared = 0.0
+                for counts, m in cols.values():
+                    pool = m / (pooled + beta)
+                    shared += min((n + alpha * pool) / (t + alpha)
+                                  for n, t in zip(counts, totals))
+                v = max(0.0, 1.0 - shared)
+            memo[sa] = v
+        return v
+
+    # -- scoring --------------------------------------------------------------------------
+    def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+        table = self.table
+        if table is None:
+            raise ConfigError("evidence 'outcome' was not bound to a task (Session binds it)")
+        if not batch.has_outcomes:
+            raise ConfigError("evidence 'outcome' needs batches with next states and rewards "
+                              "(Session.observe(..., next_observation=..., reward=...))")
+        p = self.params
+        alpha, beta, lapse, adapt = p.alpha, p.beta, p.lapse, p.adapt
+        keep = 1.0 - lapse
+        n_comb = self._n
+        total = [0.0] * n_comb
+        entries, n_actions, key_of = table.entries, table.n_actions, table.key
+        online = self._online
+        log = math.log
+        zeros = (0.0,) * n_comb
+        for s, a, s2, r, t in zip(batch.observations, batch.actions.tolist(),
+                                  batch.next_observations, batch.rewards.tolist(),
+                                  batch.terminated.tolist()):
+            sa = int(s) * n_actions + a
+            entry = entries.get(sa)
+            if entry is None:  # no simulated person ever did this: the same for every c
+                continue
+            cols, totals, pooled = entry
+            key = key_of(s2, r, t)
+            col = cols.get(key)
+            if col is None:
+                counts, pool = zeros, beta / (pooled + beta)
+            else:
+                counts, pool = col[0], col[1] / (pooled + beta)
+            seen = online.get(sa)
+            if seen is None:
+                n_o = n = 0.0
+            else:
+                n_o, n = seen[0].get(key, 0.0), seen[1]
+            prior = alpha * pool + n_o
+            floor = lapse * pool
+            for c in range(n_comb):
+                total[c] += log(keep * (counts[c] + prior) / (totals[c] + n + alpha) + floor)
+            if adapt:
+                if seen is None:
+                    seen = online[sa] = [{}, 0.0]
+                seen[0][key] = n_o + 1.0
+                seen[1] = n + 1.0
+        return np.array(total)
+
+
+def _declares_model(task) -> bool:
+    """Whether the task overrides :meth:`Task.transition_model`."""
+    from capframe.interfaces import Task
+
+    method = getattr(type(task), "transition_model", None)
+    return method is not None and method is not Task.transition_model
+
+
+def _simulated_person(context, combination: int):
+    """The pre-training simulator's task with a fixed person of ``combination``."""
+    if context.simulator is not None:
+        task = context.simulator(combination)
+    else:  # outside an experiment: the session's task, with that person
+        task = copy.deepcopy(context.task)
+        task.set_capabilities(combination)
+    task.reset_index(seed=0)  # the person's combination takes effect at a reset
+    return task
+
+
+def _factory(params: OutcomeEvidenceParams) -> OutcomeEvidence:
+    return OutcomeEvidence(params)
+
+
+@capframe.hookimpl
+def capframe_register_evidence_sources():
+    return [ComponentSpec(name="outcome", kind="evidence", factory=_factory,
+                          params=OutcomeEvidenceParams,
+                          description="what followed each action, against each combination's "
+                                      "simulated person (pre-training counts or the task's "
+                                      "model)")]
