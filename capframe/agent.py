@@ -176,8 +176,13 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                     enabled = session.enabled_actions
                     updates += 1
                     if updates % record_every == 0:
-                        estimates.append((session.n_evidence,
-                                          tuple(float(m) for m in session.marginals)))
+                        record = (session.n_evidence, tuple(float(m) for m in session.marginals))
+                        if estimates[-1][0] == record[0]:
+                            # an update from exploratory steps alone (a source reads them):
+                            # one record per evidence step, the latest
+                            estimates[-1] = record
+                        else:
+                            estimates.append(record)
             if available is not None:
                 nxt = available(enabled, s2)
             else:

@@ -103,7 +103,9 @@ def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
         from capframe.results import convergence
 
         est = read_estimates(out, space.names) if estimates is None else estimates
-        p = plot_convergence(out, space, convergence(est, space, cfg.agent.threshold))
+        p = plot_convergence(out, space, convergence(
+            est, space, cfg.agent.threshold,
+            truth=lambda n: cfg.person.final(space, space.combination_index(n))))
         if p:
             paths.append(p)
     return paths

@@ -57,6 +57,13 @@ def summarise(out: Path, cfg, space, returns: Returns | None = None,
     out = Path(out)
     d = cfg.agent.threshold
     early = cfg.experiment.early_episodes
+    person = getattr(cfg, "person", None)
+
+    def truth(name: str) -> int:
+        """The person's combination at the end of the run (``[person]`` changes)."""
+        c = space.combination_index(name)
+        return person.final(space, c) if person is not None else c
+
     if returns is None:
         returns = read_returns(out)
     summary: dict[str, Any] = {"early_episodes": early, "threshold": d, "agents": {}}
@@ -88,7 +95,7 @@ def summarise(out: Path, cfg, space, returns: Returns | None = None,
         steps_to_right = []
         never = 0
         for (trial, combo), seq in runs.items():
-            true = space.combination_index(combo)
+            true = truth(combo)
             steps = np.array([s for s, _ in seq])
             marg = np.array([m for _, m in seq])  # (updates, k)
             present = np.array([bool(true >> j & 1) for j in range(space.k)])
@@ -113,7 +120,7 @@ def summarise(out: Path, cfg, space, returns: Returns | None = None,
             "runs_all_right_at_end": 1.0 - never / max(1, len(runs)),
             "median_steps_until_right_for_good": float(np.median(steps_to_right)) if steps_to_right else None,
             "by_combination": convergence({agent: runs}, space, d,
-                                          cfg.experiment.episodes)[agent],
+                                          cfg.experiment.episodes, truth=truth)[agent],
         }
     return summary
 
@@ -152,7 +159,7 @@ def run_convergence(seq: list[tuple[int, tuple[float, ...]]], true: int, thresho
 
 
 def convergence(estimates: Estimates, space, threshold: float,
-                episodes: int | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+                episodes: int | None = None, truth=None) -> dict[str, dict[str, dict[str, Any]]]:
     """How often and how fast the thresholded estimate becomes right and stays right, per
     agent and person combination (over trials): ``runs``; ``right_at_end`` (fraction of
     runs); ``median_steps`` / ``mean_steps`` until right for good (evidence pairs, over the
@@ -162,12 +169,14 @@ def convergence(estimates: Estimates, space, threshold: float,
     is right for good (over the runs where it is right at the end). With ``episodes`` (per
     trial), ``median_episodes`` converts the steps at each run's own mean rate of evidence
     pairs per episode (``final_step / episodes``: approximate, the rate is not constant
-    within a run)."""
+    within a run). ``truth(name) -> combination``: what the estimate should end at for a
+    run whose person started as ``name`` (a person who changes during the run, ``[person]``
+    changes); default the combination itself."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for agent, runs in estimates.items():
         table = {}
         for combo in sorted({c for _, c in runs}, key=space.combination_index):
-            true = space.combination_index(combo)
+            true = truth(combo) if truth is not None else space.combination_index(combo)
             rows = [run_convergence(seq, true, threshold)
                     for (_, c), seq in sorted(runs.items()) if c == combo]
             good = [r["right_for_good"] for r in rows if r["right_for_good"] is not None]

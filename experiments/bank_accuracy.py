@@ -19,7 +19,7 @@ are the exact ``Q*`` tables (the random-capability policy is kept from BANK, whi
 ``tabular-q`` bank of CONFIG): ``capframe run CONFIG --bank OUT`` then runs the experiment
 scored by the exact policies.
 
-Run: ``python experiments/bank_accuracy.py configs/navigation-dqn.toml runs/dqn/bank.npz
+Run: ``python experiments/bank_accuracy.py configs/navigation-dqn-paper.toml runs/dqn/bank.npz
 trace.json``.
 """
 
@@ -97,8 +97,10 @@ def main(argv=None) -> None:
             trace = json.load(f)
         pairs = traced_pairs(trace, a.batches)
         q = bank.values(list(range(exact.shape[1])))
-        out = accuracy(q, exact, pairs, bank.space.names.index(a.capability),
-                       cfg.evidence[0].params)
+        policy = next((c for c in cfg.evidence if c.name == "policy"), None)
+        if policy is None:
+            ap.error("the config has no [[evidence]] name = \"policy\" table to score with")
+        out = accuracy(q, exact, pairs, bank.space.names.index(a.capability), policy.params)
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v
                           for k, v in out.items()}, indent=2))
 

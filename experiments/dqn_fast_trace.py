@@ -24,7 +24,7 @@ batches before the first gradient step, and ``dL = L[with] - L[without]`` (each 
 combination against the same one without the capability) over the first ``--k`` batches
 and per batch before the loss. ``--out FILE`` writes the whole trace as JSON.
 
-Run: ``python experiments/dqn_fast_trace.py configs/navigation-dqn.toml runs/dqn/bank.npz
+Run: ``python experiments/dqn_fast_trace.py configs/navigation-dqn-paper.toml runs/dqn/bank.npz
 [--frozen]`` (about a minute on navigation's quick config).
 """
 

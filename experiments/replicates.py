@@ -16,7 +16,7 @@ banks of one learner), so a comparison between learners needs several seeds.
   ends on the right side of d when the person lacks it and when they have it, with the
   lowest and highest share of one seed.
 
-Run: ``python experiments/replicates.py run configs/navigation-dqn.toml --seeds 0 1 2 3 4
+Run: ``python experiments/replicates.py run configs/navigation-dqn-paper.toml --seeds 0 1 2 3 4
 --trials 10 --out runs/rep && python experiments/replicates.py table runs/rep/*-s*``.
 """
 

@@ -11,6 +11,9 @@ policy bank (pre-trained by the first variant, loaded by the others):
 * ``both-good`` / ``both-poor``: policy evidence and that detector fused.
 * ``both-good-tempered``: the same with the policy evidence's weight at 0.25 (a fusion
   control: trust the policy's evidence less).
+* ``capframe``, ``capframe+vision-good``, ``capframe+vision-poor``: capframe's recommended
+  estimator (outcome evidence, learned-choice policy evidence, probing, the change model)
+  alone and with each detector added.
 
 Measured, per variant, over every trial and person: the fraction of runs whose thresholded
 estimate (each capability present iff its marginal >= d) is right, at every evidence step
@@ -58,15 +61,32 @@ VARIANTS: dict[str, tuple[float, dict | None]] = {
     "both-good": (1.0, GOOD),
     "both-poor": (1.0, POOR),
     "both-good-tempered": (TEMPERED, GOOD),
+    "capframe": (1.0, None),
+    "capframe+vision-good": (1.0, GOOD),
+    "capframe+vision-poor": (1.0, POOR),
 }
 """name -> (weight of the policy evidence, 0 for off; the vision source's detector, None
-for off)."""
+for off). The ``capframe`` variants replace the paper's policy evidence with capframe's
+recommended estimator (the default ``[[evidence]]`` tables, probing, the change model),
+the vision source added to it where a detector is named."""
+PAPER_VARIANTS = tuple(n for n in VARIANTS if not n.startswith("capframe"))
 
 
 def variant_config(raw: dict[str, Any], name: str) -> dict[str, Any]:
     """The base config with the evidence tables switched for variant ``name``."""
     policy_weight, detector = VARIANTS[name]
     data = copy.deepcopy(raw)
+    if name.startswith("capframe"):
+        from capframe.config import recommended_evidence
+
+        vision = next(t for t in data.get("evidence", []) if t.get("name") == "vision")
+        data["evidence"] = recommended_evidence()
+        if detector is not None:
+            data["evidence"].append({**vision, **detector, "enabled": True})
+        data.get("agent", {}).pop("probe", None)  # the paper's settings: back to defaults
+        data.get("capability_model", {}).pop("change_rate", None)
+        data.setdefault("experiment", {})["record_contributions"] = True
+        return data
     tables = data.get("evidence", [])
     kinds = {t.get("name"): t for t in tables}
     if set(kinds) != {"policy", "vision"}:
@@ -195,7 +215,9 @@ def plot(curves, results, out: Path) -> list[Path]:
 
     style = {"policy": ("k", "-"), "vision-good": ("tab:blue", "--"),
              "vision-poor": ("tab:orange", "--"), "both-good": ("tab:blue", "-"),
-             "both-poor": ("tab:orange", "-"), "both-good-tempered": ("tab:green", "-")}
+             "both-poor": ("tab:orange", "-"), "both-good-tempered": ("tab:green", "-"),
+             "capframe": ("tab:red", "-"), "capframe+vision-good": ("tab:purple", "-"),
+             "capframe+vision-poor": ("tab:brown", "-")}
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, (grid, acc) in curves.items():
         color, ls = style.get(name, (None, "-"))
@@ -211,7 +233,7 @@ def plot(curves, results, out: Path) -> list[Path]:
     fig.savefig(paths[0], dpi=110)
     plt.close(fig)
 
-    fused = [n for n in curves if n.startswith("both")]
+    fused = [n for n in curves if n.startswith("both") or n.startswith("capframe+")]
     if fused:
         fig, axes = plt.subplots(1, len(fused), figsize=(4 * len(fused), 3.5), sharey=True)
         for ax, name in zip(np.atleast_1d(axes), fused):
@@ -239,8 +261,11 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--figures", default=None, help="Copy the figures into this folder.")
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS),
+                    help=f"which variants (default all): {', '.join(VARIANTS)}")
     args = ap.parse_args()
-    res = run_variants(args.config, args.out, workers=args.workers)
+    res = run_variants(args.config, args.out, workers=args.workers,
+                       variants=tuple(args.variants))
     print(json.dumps({n: {k: v[k] for k in ("accuracy_area", "right_at_horizon",
                                            "runs_all_right_at_end", "wall_time_s")}
                       for n, v in res["variants"].items()}, indent=2))

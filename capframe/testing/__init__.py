@@ -299,13 +299,20 @@ def check_capability_model(spec, seed: int = 0) -> list[str]:
 
     from capframe.capabilities import CapabilitySpace
 
+    import attrs
+
     done = []
     rng = np.random.default_rng(seed)
+    base = spec.params()
+    # a model with knobs that depart from Bayes (capframe's joint: forgetting, change_rate)
+    # is checked with them off; one whose defaults depart otherwise skips the Bayes checks
+    knobs = {f: 0.0 for f in ("forgetting", "change_rate") if hasattr(base, f)}
+    exact_params = attrs.evolve(base, **knobs) if knobs and attrs.has(type(base)) else base
     for k in (1, 2, 3):
         space = CapabilitySpace(tuple(f"c{j}" for j in range(k)))
         prior = space.independent_log_prior(0.8)
         lls = [rng.normal(scale=3.0, size=space.n_combinations) for _ in range(4)]
-        model = spec.factory(spec.params(), space=space, log_prior=prior)
+        model = spec.factory(exact_params, space=space, log_prior=prior)
         for ll in lls:
             model.update(ll)
         p = model.probabilities
@@ -320,13 +327,13 @@ def check_capability_model(spec, seed: int = 0) -> list[str]:
         want = np.zeros(space.n_combinations)
         for idx, w in brute:
             want[idx] = w / z
-        params = getattr(spec.params(), "forgetting", 0.0)
+        params = any(getattr(exact_params, f, 0.0) for f in ("forgetting", "change_rate"))
         if not params:
             _require(np.allclose(p, want, atol=1e-9), f"k={k}: {p} differs from Bayes {want}")
         marg = model.marginals
         _require(np.allclose(marg, p @ space.bits, atol=1e-9),
                  "marginals != probabilities @ bits")
-        other = spec.factory(spec.params(), space=space, log_prior=prior)
+        other = spec.factory(exact_params, space=space, log_prior=prior)
         for ll in reversed(lls):
             other.update(ll)
         if not params:
@@ -344,33 +351,53 @@ def check_evidence_source(spec, task_spec, bank, seed: int = 0) -> list[str]:
     from capframe.interfaces import EvidenceBatch, EvidenceContext
     from capframe_plugins.models.joint import JointCapabilityModel
 
+    from capframe.session import _reads
+
     done = []
     task = task_spec.factory(task_spec.params())
     src = spec.factory(spec.params())
     n_actions = task.action_space.n
+    reads = _reads(src)
+
+    def simulator(c):
+        return task_spec.factory(task_spec.params(), capabilities=c)
 
     def bind():  # a fresh, seeded context: "deterministic" means same batch, same seed
         src.bind(EvidenceContext(capability_space=task.capability_space, n_actions=n_actions,
                                  bank=bank, task=task, requirements=task.requirement_matrix,
-                                 rng=np.random.default_rng(seed)))
+                                 rng=np.random.default_rng(seed), simulator=simulator,
+                                 initial_policy=getattr(bank, "random_policy", None)))
 
     bind()
     rng = np.random.default_rng(seed)
     enabled = np.ones((10, n_actions), bool)
     seen = ""
-    if getattr(src, "uses_extras", False) and getattr(task, "has_cues", False):
-        # a source that reads cues is scored on what a detector saw in a seeded rollout
-        states, actions, extras = [], [], []
+    cues = "extras" in reads and getattr(task, "has_cues", False)
+    if cues or "outcomes" in reads:
+        # a source that reads cues or outcomes is scored on a seeded rollout: what a
+        # detector saw, what followed each action (every other step exploratory)
+        states, actions, extras, nexts, rewards, terms, truncs = [], [], [], [], [], [], []
         s = task.reset_index(seed=seed)
         while len(states) < 10:
             a = int(rng.integers(n_actions))
-            s2, _, te, tr = task.step_index(a)
+            s2, r, te, tr = task.step_index(a)
             states.append(s)
             actions.append(a)
-            extras.append(task.cues())
+            extras.append(task.cues() if cues else None)
+            nexts.append(s2)
+            rewards.append(r)
+            terms.append(te)
+            truncs.append(tr)
             s = task.reset_index() if te or tr else s2
-        batch = EvidenceBatch.of(states, actions, enabled, extras=extras)
-        seen = " (on a seeded rollout with the task's cues)"
+        explored = [i % 2 == 1 for i in range(10)] if "exploratory" in reads else None
+        batch = EvidenceBatch.of(states, actions, enabled, extras=extras if cues else (),
+                                 next_observations=nexts, rewards=rewards, terminated=terms,
+                                 truncated=truncs, exploratory=explored)
+        if "exploratory" not in reads:
+            batch = batch.greedy()
+        seen = (" (on a seeded rollout with the task's "
+                + " and ".join(w for w, on in (("cues", cues), ("outcomes", "outcomes" in reads))
+                               if on) + ")")
     else:
         states = rng.integers(task.n_discrete_states, size=10).tolist()
         actions = rng.integers(n_actions, size=10)

@@ -47,12 +47,14 @@ class JointParams:
     bounded by about ``1/f`` batches of evidence."""
     change_rate: float = attrs.field(default=1e-4, validator=_change_rate)
     """The person may change (fatigue, an injury, a hearing aid put in): before each update
-    every capability flips independently with this probability (the prediction step of a
-    hidden Markov model over combinations; a combination the prior rules out stays ruled
-    out). The estimate then follows a person who loses or gains a capability mid-run, and a
-    capability nothing has tested for a long time drifts back towards uncertain, which is
-    where probing (``agent.probe``) tests it again. 0: a person who never changes (the
-    paper's exact Bayes)."""
+    each capability, independently, is drawn afresh from its prior with this probability
+    (the prediction step of a hidden Markov model over combinations whose stationary belief
+    is the prior; a combination the prior rules out stays ruled out). The estimate then
+    follows a person who loses or gains a capability mid-run, its confidence is bounded
+    (about ``log(1 / (change_rate (1 - prior)))`` nats of log-odds for a present capability,
+    ``log(1 / (change_rate prior))`` for an absent one, plus one update's evidence), and a capability
+    nothing tests any more drifts back towards the prior, where the robot tries it again.
+    0: a person who never changes (the paper's exact Bayes)."""
 
 
 class JointCapabilityModel(CapabilityModel):
@@ -68,11 +70,13 @@ class JointCapabilityModel(CapabilityModel):
         self.change_rate = float(change_rate)
         idx = np.arange(space.n_combinations)
         self._flips = [idx ^ (1 << j) for j in range(space.k)]
+        self._bit_on = [(idx >> j & 1).astype(bool) for j in range(space.k)]
         self.space = space
         self._prior = self._normalise(self._check_prior(log_prior))
         self._log = self._prior.copy()
         self._any_ruled_out = bool(np.isneginf(self._log).any())
         self._prior_ruled_out = np.isneginf(self._prior) if self._any_ruled_out else None
+        self._stationary = (np.exp(self._prior) @ space.bits).tolist()
         self._small = space.n_combinations <= 64
         self._log_list = self._log.tolist()
         self._prior_list = self._prior.tolist()
@@ -100,6 +104,7 @@ class JointCapabilityModel(CapabilityModel):
         self._log = self._prior.copy()
         self._prior_ruled_out = np.isneginf(self._prior) if np.isneginf(self._prior).any() \
             else None
+        self._stationary = (np.exp(self._prior) @ self.space.bits).tolist()
         self._any_ruled_out = bool(np.isneginf(self._log).any())
         self._log_list = self._log.tolist()
         self._prior_list = self._prior.tolist()
@@ -133,12 +138,15 @@ class JointCapabilityModel(CapabilityModel):
         return True
 
     def _predict(self, base: np.ndarray) -> np.ndarray:
-        """The change step: each capability flips with ``change_rate``, independently;
-        combinations the prior rules out stay ruled out."""
+        """The change step: with probability ``change_rate`` each capability, independently,
+        is drawn afresh from its prior marginal (so the prior is the stationary belief, and
+        a capability nothing tests drifts back to it); combinations the prior rules out stay
+        ruled out."""
         h = self.change_rate
         p = np.exp(base - base.max())
-        for flip in self._flips:
-            p = (1.0 - h) * p + h * p[flip]
+        for flip, on, pi in zip(self._flips, self._bit_on, self._stationary):
+            rest = p + p[flip]  # the belief over the other capabilities
+            p = (1.0 - h) * p + h * np.where(on, pi, 1.0 - pi) * rest
         if self._prior_ruled_out is not None:
             p[self._prior_ruled_out] = 0.0
         with np.errstate(divide="ignore"):

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    cfg = load_config(REPO / "configs" / "navigation-quick.toml", overrides={
+    cfg = load_config(REPO / "configs" / "navigation-paper.toml", overrides={
         "pretrain.episodes": 30, "experiment.trials": 1, "experiment.episodes": 6})
     tmp = tmp_path_factory.mktemp("accuracy")
     pretrain(cfg, workers=1).save(tmp / "bank.npz")
@@ -32,7 +32,7 @@ def test_exact_bank_and_accuracy_figures(small, capsys):
     acc = experiment_scripts.load("bank_accuracy")
     trace = experiment_scripts.load("dqn_fast_trace")
     cfg, tmp = small
-    acc.main([str(REPO / "configs" / "navigation-quick.toml"), str(tmp / "bank.npz"),
+    acc.main([str(REPO / "configs" / "navigation-paper.toml"), str(tmp / "bank.npz"),
               "--write-exact", str(tmp / "exact.npz")])
     exact_bank = load_bank(cfg, tmp / "exact.npz")  # loads as a tabular-q bank of cfg
     q3 = value_iteration(NavigationTask(capabilities=3).transition_model(), 0.95)
@@ -58,7 +58,7 @@ def test_exact_bank_and_accuracy_figures(small, capsys):
     path = tmp / "trace.json"
     path.write_text(json.dumps(runs))
     capsys.readouterr()
-    acc.main([str(REPO / "configs" / "navigation-quick.toml"), str(tmp / "bank.npz"), str(path)])
+    acc.main([str(REPO / "configs" / "navigation-paper.toml"), str(tmp / "bank.npz"), str(path)])
     printed = json.loads(capsys.readouterr().out)
     assert printed["pairs"] == got["pairs"]
     assert printed["dL_per_pair"] == round(got["dL_per_pair"], 4)
@@ -68,5 +68,5 @@ def test_exact_bank_needs_a_tabular_config(small, tmp_path):
     acc = experiment_scripts.load("bank_accuracy")
     _cfg, tmp = small
     with pytest.raises(SystemExit):
-        acc.main([str(REPO / "configs" / "navigation-dqn.toml"), str(tmp / "bank.npz"),
+        acc.main([str(REPO / "configs" / "navigation-dqn-paper.toml"), str(tmp / "bank.npz"),
                   "--write-exact", str(tmp_path / "x.npz")])

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    cfg = load_config(REPO / "configs" / "navigation-dqn.toml", overrides={
+    cfg = load_config(REPO / "configs" / "navigation-dqn-paper.toml", overrides={
         "learner.hidden": [16], "learner.learning_starts": 50, "pretrain.episodes": 20,
         "experiment.trials": 1, "experiment.episodes": 8})
     path = tmp_path_factory.mktemp("trace") / "bank.npz"

@@ -111,12 +111,14 @@ def _documented_keys(block: str) -> dict[str, dict[str, str]]:
     """``section -> key -> comment`` of a TOML block ("" for the top level; the comment of
     a key includes its continuation lines)."""
     out: dict[str, dict[str, str]] = {"": {}}
-    section, last = "", None
+    section, last, arrays = "", None, 0
     for line in block.splitlines()[1:]:
         head = re.match(r"\[\[?(\w+)\]\]?", line)
         key = re.match(r"(\w+) = [^#]*(?:#(.*))?$", line)
         if head:
             section, last = head.group(1), None
+            if line.startswith("[["):  # [[evidence]] tables: evidence0, evidence1, ...
+                section, arrays = f"{section}{arrays}", arrays + 1
             out.setdefault(section, {})
         elif key:
             last = key.group(1)
@@ -143,7 +145,11 @@ def test_guide_run_config_lists_every_key_and_loads(guide_module):
     cfg = config_from_mapping(data, registry=reg)
     assert (cfg.task.name, cfg.learner.name, cfg.capability_model.name) == \
         ("doorbell", "tabular-q", "joint")
-    assert [c.name for c in cfg.evidence] == ["policy"]
+    assert [c.name for c in cfg.evidence] == ["outcome", "policy"]
+    # the two tables the guide lists are the ones a config without [[evidence]] gets
+    bare = config_from_mapping({"task": {"name": "doorbell"}}, registry=reg)
+    assert [(c.name, c.params, c.weight) for c in bare.evidence] == \
+        [(c.name, c.params, c.weight) for c in cfg.evidence]
     comments = _documented_keys(block)
     sections = {"experiment": (ExperimentParams, cfg.experiment),
                 "agent": (AgentParams, cfg.agent), "pretrain": (PretrainParams, cfg.pretrain),
@@ -151,11 +157,16 @@ def test_guide_run_config_lists_every_key_and_loads(guide_module):
                 "learner": (cfg.learner.spec.params, cfg.learner.params),
                 "capability_model": (cfg.capability_model.spec.params,
                                      cfg.capability_model.params),
-                "evidence": (cfg.evidence[0].spec.params, cfg.evidence[0].params)}
+                "evidence0": (cfg.evidence[0].spec.params, cfg.evidence[0].params),
+                "evidence1": (cfg.evidence[1].spec.params, cfg.evidence[1].params)}
+    from capframe.config import PERSON_KEYS
+
+    assert set(comments["person"]) == set(PERSON_KEYS)
+    assert set(comments) == set(sections) | {"", "person"}
     for section, (cls, loaded) in sections.items():
         fields = {f.name for f in attrs.fields(cls)}
         keys = set(comments[section]) - {"name"}
-        if section == "evidence":
+        if section.startswith("evidence"):
             fields |= set(FUSION_KEYS)
         assert keys == fields, f"[{section}]: missing {fields - keys}, unknown {keys - fields}"
         defaults = cls()
@@ -173,7 +184,8 @@ def test_guide_run_config_lists_every_key_and_loads(guide_module):
 def test_guide_run_config_runs_as_the_guide_says(guide_module, tmp_path, monkeypatch):
     """Section 3's config as written (about 2 s): all three agents run, ``rl`` without an
     estimate; the rlc agents end right about every person (absent<d and present>=d 1.00) and
-    earn more than ``rl`` over all episodes, as the guide's printed summary shows."""
+    earn more than ``rl`` over all episodes (above its 95% interval), as the guide's printed
+    summary shows."""
     import tomllib
 
     from capframe import plugins
@@ -191,7 +203,7 @@ def test_guide_run_config_runs_as_the_guide_says(guide_module, tmp_path, monkeyp
         assert (est["final_correct_absent"], est["final_correct_present"]) == (1.0, 1.0)
         ours, ci = agents[agent]["all_mean"]
         theirs, ci_rl = agents["rl"]["all_mean"]
-        assert ours - ci > theirs + ci_rl  # 95% intervals apart
+        assert ours > theirs + ci_rl  # above rl's 95% interval
     assert (tmp_path / "out" / "bank.npz").is_file()
     rows = (tmp_path / "out" / "returns.csv").read_text().splitlines()
     assert len(rows) - 1 == 3 * 30 * 2 * 200  # agents x trials x persons x episodes

@@ -75,6 +75,14 @@ def test_variants_switch_the_sources_by_config():
     raw = tomllib.loads((REPO / "configs" / "vision-quick.toml").read_text())
     for name, (policy_weight, detector) in mod.VARIANTS.items():
         cfg = config_from_mapping(mod.variant_config(raw, name))
+        if name.startswith("capframe"):  # the recommended estimator, vision added or not
+            names = [c.name for c in cfg.evidence]
+            assert names == ["outcome", "policy"] + (["vision"] if detector else [])
+            assert cfg.agent.probe > 0 and cfg.capability_model.params.change_rate > 0
+            if detector is not None:
+                assert cfg.evidence[2].params.sd_present == (detector["sd_present"],)
+            continue
+        assert cfg.agent.probe == 0.0 and cfg.capability_model.params.change_rate == 0.0
         policy, vision = cfg.evidence
         assert policy.enabled == (policy_weight > 0)
         assert vision.enabled == (detector is not None)

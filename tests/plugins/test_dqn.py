@@ -295,7 +295,7 @@ def conditioned_bank():
     from capframe.config import load_config
     from capframe.experiment import pretrain
 
-    cfg = load_config(ROOT / "configs" / "navigation-dqn.toml", overrides={
+    cfg = load_config(ROOT / "configs" / "navigation-dqn-paper.toml", overrides={
         "learner.name": "dqn-conditioned", "learner.hidden": [16],
         "learner.learning_starts": 100, "pretrain.episodes": 5})
     return cfg, pretrain(cfg, workers=1)
@@ -402,7 +402,7 @@ def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tm
     from capframe.experiment import run_experiment
 
     for name in ("dqn", "dqn-conditioned"):
-        cfg = load_config(ROOT / "configs" / "navigation-dqn.toml", overrides={
+        cfg = load_config(ROOT / "configs" / "navigation-dqn-paper.toml", overrides={
             "learner.name": name, "learner.hidden": [16], "learner.learning_starts": 50,
             "pretrain.episodes": 3, "experiment.trials": 1, "experiment.episodes": 3,
             "experiment.combinations": ["none", "fast+open"]})
@@ -419,14 +419,14 @@ def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tm
 @pytest.mark.parametrize("name", ["dqn", "dqn-conditioned"])
 def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_capabilities(
         tmp_path, name):
-    """configs/navigation-dqn.toml (docs/results/dqn.md): paper Fig. 2b's early ordering
+    """configs/navigation-dqn-paper.toml (docs/results/dqn.md): paper Fig. 2b's early ordering
     RLC k-exp > RLC > RL, every absent capability ends below d in every run, and rlc keeps
     present ``fast`` in at least 9 of 10 runs, as tabular Q-learning does (measured: all 10
     with both learners; 5 of 10 for ``dqn`` when the online copy waited 500 transitions)."""
     from capframe.config import load_config
     from capframe.experiment import run_experiment
 
-    cfg = load_config(ROOT / "configs" / "navigation-dqn.toml",
+    cfg = load_config(ROOT / "configs" / "navigation-dqn-paper.toml",
                       overrides={"learner.name": name})
     summary = run_experiment(cfg, tmp_path / name, workers=2, plots=False,
                              log=lambda *a: None)
@@ -546,7 +546,7 @@ def test_a_bank_of_ensembles_answers_with_the_means(tmp_path):
     from capframe.config import load_config
     from capframe.experiment import load_bank, pretrain
 
-    cfg = load_config(ROOT / "configs" / "navigation-dqn.toml", overrides={
+    cfg = load_config(ROOT / "configs" / "navigation-dqn-paper.toml", overrides={
         "learner.ensemble": 2, "learner.hidden": [16], "learner.learning_starts": 50,
         "pretrain.episodes": 4, "experiment.trials": 1, "experiment.episodes": 3})
     bank = pretrain(cfg, workers=1)

@@ -749,7 +749,7 @@ def test_quick_experiment_end_to_end(tmp_path):
 
 
 def test_both_configs_are_the_papers_parameters():
-    for name in ("manipulation.toml", "manipulation-quick.toml"):
+    for name in ("manipulation.toml", "manipulation-paper.toml", "manipulation-quick.toml"):
         cfg = load_config(REPO / "configs" / name)
         assert cfg.task.name == "manipulation"
         assert (cfg.learner.params.alpha, cfg.learner.params.gamma) == (0.1, 0.95)
@@ -757,13 +757,22 @@ def test_both_configs_are_the_papers_parameters():
         assert cfg.agent.batch_length == 10 and cfg.agent.threshold == 0.5
         assert cfg.experiment.plot_combinations == ("none", "swap")
     full = load_config(REPO / "configs" / "manipulation.toml")
-    assert full.experiment.trials == 20 and full.experiment.agents == ("rl", "rlc", "rlc-kexp")
+    assert full.experiment.trials == 30 and full.experiment.agents == ("rl", "rlc", "rlc-kexp")
+    paper = load_config(REPO / "configs" / "manipulation-paper.toml")
+    # the paper's estimator at the same scale: only the estimator differs
+    assert (paper.experiment, paper.task, paper.learner, paper.pretrain) == (
+        full.experiment, full.task, full.learner, full.pretrain)
+    assert [c.name for c in full.evidence] == ["outcome", "policy"]
+    assert [(c.name, c.params.variant, c.params.repeats) for c in paper.evidence] == [
+        ("policy", "paper", "every")]
+    assert (paper.agent.probe, paper.capability_model.params.change_rate) == (0.0, 0.0)
+    assert attrs.evolve(paper.agent, probe=full.agent.probe) == full.agent
 
 
 def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
     """configs/manipulation-robust.toml differs from the paper-scale config only by the three
     settings of configs/navigation-robust.toml and the all-capable start."""
-    full = load_config(REPO / "configs" / "manipulation.toml")
+    full = load_config(REPO / "configs" / "manipulation-paper.toml")
     robust = load_config(REPO / "configs" / "manipulation-robust.toml")
     nav = load_config(REPO / "configs" / "navigation-robust.toml")
     assert robust.agent.evidence_min_visits == nav.agent.evidence_min_visits > 0
@@ -772,7 +781,8 @@ def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
     assert robust.evidence[0].params.variant == "masked-combination"
     assert attrs.evolve(robust.agent, evidence_min_visits=0) == full.agent
     assert robust.experiment.init == "all-capable" and full.experiment.init == "random"
-    assert attrs.evolve(robust.experiment, init="random") == full.experiment
+    # the robust config kept the first release's 20 trials; the paper config now has 30
+    assert attrs.evolve(robust.experiment, init="random", trials=30) == full.experiment
     assert (robust.task, robust.learner, robust.pretrain) == (
         full.task, full.learner, full.pretrain)
 

@@ -127,8 +127,9 @@ def test_missing_task_and_invalid_toml(tmp_path):
         load_config(_write(tmp_path, 'seed = -1\n[task]\nname = "navigation"\n', "s.toml"))
 
 
-def test_the_shipped_navigation_config_loads():
-    cfg = load_config(ROOT / "configs" / "navigation.toml")
+@pytest.mark.parametrize("name", ["navigation.toml", "navigation-paper.toml"])
+def test_the_shipped_navigation_configs_load(name):
+    cfg = load_config(ROOT / "configs" / name)
     assert cfg.seed == 0
     assert cfg.experiment.trials == 30 and cfg.experiment.episodes == 1000
     assert cfg.experiment.agents == ("rl", "rlc", "rlc-kexp")
@@ -137,9 +138,19 @@ def test_the_shipped_navigation_config_loads():
     assert cfg.learner.params.alpha == 0.1 and cfg.learner.params.gamma == 0.95
     assert cfg.agent.prior == 0.8 and cfg.agent.threshold == 0.5 and cfg.agent.batch_length == 10
     assert cfg.capability_model.name == "joint"
-    (ev,) = cfg.evidence
-    assert ev.name == "policy" and ev.params.variant == "paper"
-    assert ev.params.likelihood == "boltzmann" and ev.params.epsilon == 0.05
+    if name == "navigation-paper.toml":  # the paper's estimator, nothing of capframe's
+        (ev,) = cfg.evidence
+        assert ev.name == "policy" and ev.params.variant == "paper"
+        assert ev.params.repeats == "every" and ev.weight == 1.0
+        assert ev.params.likelihood == "boltzmann" and ev.params.epsilon == 0.05
+        assert cfg.agent.probe == 0.0 and cfg.capability_model.params.change_rate == 0.0
+    else:  # no [[evidence]]: the recommended estimator
+        assert [e.name for e in cfg.evidence] == ["outcome", "policy"]
+        outcome, policy = cfg.evidence
+        assert outcome.params.model == "auto"
+        assert (policy.params.repeats, policy.params.variant, policy.weight) == (
+            "learned", "masked-combination", 0.05)
+        assert cfg.agent.probe > 0 and cfg.capability_model.params.change_rate > 0
 
 
 def test_overrides_and_defaults(tmp_path):
@@ -147,7 +158,7 @@ def test_overrides_and_defaults(tmp_path):
     cfg = load_config(path, overrides={"experiment.trials": 2, "agent.batch_length": 5})
     assert cfg.experiment.trials == 2 and cfg.agent.batch_length == 5
     assert cfg.learner.name == "tabular-q" and cfg.capability_model.name == "joint"
-    assert [e.name for e in cfg.evidence] == ["policy"]
+    assert [e.name for e in cfg.evidence] == ["outcome", "policy"]  # the recommended
 
 
 def test_cli_run_with_a_bad_config_exits_2(tmp_path):
@@ -178,7 +189,7 @@ def test_cli_bad_override_exits_2(tmp_path):
 def test_set_reaches_into_the_evidence_array_and_reports_bad_parents(tmp_path):
     from capframe.config import load_config as load
 
-    path = Path(__file__).resolve().parents[2] / "configs" / "navigation-quick.toml"
+    path = Path(__file__).resolve().parents[2] / "configs" / "navigation-paper.toml"
     cfg = load(path, overrides={"evidence.temperature": 1.5, "evidence.0.epsilon": 0.2})
     (ev,) = cfg.evidence
     assert ev.params.temperature == 1.5 and ev.params.epsilon == 0.2
@@ -187,6 +198,12 @@ def test_set_reaches_into_the_evidence_array_and_reports_bad_parents(tmp_path):
     text = str(exc.value)
     assert "--set seed.x: seed is not a table" in text
     assert "--set evidence.3.a: evidence is an array of 1 table(s); index it with 0..0" in text
+    # a config without [[evidence]]: --set reaches into the recommended tables
+    quick = path.with_name("navigation-quick.toml")
+    cfg = load(quick, overrides={"evidence.1.weight": 0.5, "evidence.0.lapse": 0.1})
+    assert cfg.evidence[1].weight == 0.5 and cfg.evidence[0].params.lapse == 0.1
+    with pytest.raises(ConfigError, match="evidence is an array; index it"):
+        load(quick, overrides={"evidence.temperature": 1.5})
 
 
 def test_range_errors_are_reported_per_field(tmp_path):

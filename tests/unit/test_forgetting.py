@@ -113,8 +113,10 @@ def test_valid_forgetting_is_accepted(f):
 def test_default_is_exact_bayes_and_the_factory_passes_forgetting_on():
     assert JointParams().forgetting == 0.0
     assert JointCapabilityModel(SPACE).forgetting == 0.0
+    assert JointCapabilityModel(SPACE).change_rate == 0.0  # the class: exact Bayes
+    assert JointParams().change_rate > 0  # the recommended estimator's config default
     spec = capframe.get_registry().get("capability-model", "joint")
-    model = spec.factory(JointParams(forgetting=0.25), SPACE)
+    model = spec.factory(JointParams(forgetting=0.25, change_rate=0.0), SPACE)
     assert isinstance(model, JointCapabilityModel) and model.forgetting == 0.25
     # and it acts: one update from the uniform prior, then no evidence, by hand
     model.update(np.array([0.0, 1.0, 2.0, 3.0]))
