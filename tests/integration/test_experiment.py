@@ -314,8 +314,8 @@ def test_cli_run_tiny(base, tmp_path):
 
 @pytest.mark.slow
 def test_full_scale_navigation_reproduces_the_papers_ordering(tmp_path):
-    """Paper Fig. 2b: in early episodes RLC k-exp > RLC > RL."""
-    cfg = load_config(REPO / "configs" / "navigation.toml")
+    """Paper Fig. 2b: in early episodes RLC k-exp > RLC > RL (the paper's estimator)."""
+    cfg = load_config(REPO / "configs" / "navigation-paper.toml")
     summary = run_experiment(cfg, tmp_path / "full", plots=False, log=lambda m: None)
     early = {a: summary["agents"][a]["early_mean"][0] for a in AGENTS}
     assert early["rlc-kexp"] > early["rlc"] > early["rl"], early

@@ -789,10 +789,10 @@ def test_the_robust_config_is_the_paper_config_plus_the_robust_estimator():
 
 @pytest.mark.slow
 def test_full_scale_manipulation(tmp_path):
-    """configs/manipulation.toml (about 5 minutes on 2 cores): each capability changes the
+    """configs/manipulation-paper.toml (about 5 minutes on 2 cores): each capability changes the
     pre-trained policies (asks only in the policies with ``swap``), their returns are ordered
     by capability, and in early episodes RLC k-exp beats RLC and RL (paper Fig. 8)."""
-    cfg = load_config(REPO / "configs" / "manipulation.toml")
+    cfg = load_config(REPO / "configs" / "manipulation-paper.toml")
     summary = run_experiment(cfg, tmp_path / "full", plots=False, log=lambda s: None)
     g = summary["bank_greedy_returns"]
     assert g["color+swap"]["color+swap"] > g["swap"]["swap"] > g["none"]["none"]

@@ -542,11 +542,12 @@ def test_quick_config_is_valid_and_small():
 
 @pytest.mark.slow
 def test_full_scale_run(tmp_path):
-    """configs/scavenger-hunt.toml: 16 persons x 30 trials (about 6 minutes on 2 cores).
-    What the README reports: rlc-kexp > rlc > rl in early episodes; absent capabilities end
-    right in most runs (color, which matters in three rooms only, least often); present
-    perceptual capabilities are kept in most runs."""
-    cfg = load_config(ROOT / "configs" / "scavenger-hunt.toml")
+    """configs/scavenger-hunt-paper.toml: 16 persons x 30 trials (about 6 minutes on 2
+    cores). What docs/results/scavenger-hunt.md reports of the paper's estimator: rlc-kexp >
+    rlc > rl in early episodes; absent capabilities end right in most runs (color, which
+    matters in three rooms only, least often); present perceptual capabilities are kept in
+    most runs."""
+    cfg = load_config(ROOT / "configs" / "scavenger-hunt-paper.toml")
     summary = run_experiment(cfg, tmp_path / "full", workers=2, plots=False,
                              log=lambda m: None)
     early = {a: summary["agents"][a]["early_mean"][0] for a in ("rl", "rlc", "rlc-kexp")}
