@@ -12,6 +12,8 @@ of steps, and the ratio is reported (never an absolute time: machines are shared
   10 greedy steps.
 * the same with the vision source fused in (the task's cues at every evidence step and a
   simulated detector per batch).
+* capframe's recommended estimator: outcome evidence at every step (from the task's model),
+  learned-choice policy evidence, probing and the change model.
 
 Run: ``python benchmarks/bench_throughput.py [--steps N] [--repeats R]``
 """
@@ -30,7 +32,8 @@ import capframe  # noqa: F401  (registers the gymnasium id)
 from capframe.agent import AgentParams, PretrainParams, pretrain_policy, run_online
 from capframe.bank import PolicyBank
 from capframe.session import Session
-from capframe_plugins.evidence.policy import PolicyEvidence
+from capframe_plugins.evidence.outcome import OutcomeEvidence
+from capframe_plugins.evidence.policy import PolicyEvidence, PolicyEvidenceParams
 from capframe_plugins.evidence.vision import VisionEvidence
 from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
 from capframe_plugins.models.joint import JointCapabilityModel
@@ -77,7 +80,8 @@ def capframe_plain(steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def capframe_rlc(steps: int, seed: int, vision: bool = False) -> float:
+def capframe_rlc(steps: int, seed: int, vision: bool = False,
+                 recommended: bool = False) -> float:
     task = NavigationTask(capabilities="fast+open")
     task.reset_index(seed=seed)
     space = task.capability_space
@@ -86,15 +90,25 @@ def capframe_rlc(steps: int, seed: int, vision: bool = False) -> float:
     for p in pols:
         p.load_state_dict({"q": rngq.normal(size=(task.n_discrete_states, 9))})
     bank = PolicyBank(space, task.action_names, pols, pols[3].copy())
-    sources = [PolicyEvidence()] + ([VisionEvidence()] if vision else [])
-    session = Session.from_task(task, JointCapabilityModel(space, space.independent_log_prior(0.8)),
-                                sources, bank=bank, rng=np.random.default_rng(seed))
     learner = bank.initial_policy("random")
+    params = AgentParams(epsilon=EPS, probe=0.0)
+    if recommended:
+        sources = [OutcomeEvidence(), PolicyEvidence(PolicyEvidenceParams(
+            repeats="learned", variant="masked-combination", temperature=3.0))]
+        model = JointCapabilityModel(space, space.independent_log_prior(0.8), change_rate=1e-4)
+        session = Session.from_task(
+            task, model, sources, bank=bank, rng=np.random.default_rng(seed), weights=[1, 0.05],
+            simulator=lambda c: NavigationTask(capabilities=c), initial_policy=learner.copy())
+        params = AgentParams(epsilon=EPS)
+    else:
+        sources = [PolicyEvidence()] + ([VisionEvidence()] if vision else [])
+        session = Session.from_task(task, JointCapabilityModel(
+            space, space.independent_log_prior(0.8)), sources, bank=bank,
+            rng=np.random.default_rng(seed))
     counting = Counting(task, steps)
     t0 = time.perf_counter()
     try:
-        run_online(counting, learner, session, bank, AgentParams(epsilon=EPS), 10**9,
-                   random.Random(seed))
+        run_online(counting, learner, session, bank, params, 10**9, random.Random(seed))
     except Done:
         pass
     return steps / (time.perf_counter() - t0)
@@ -106,12 +120,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     rows = {"baseline (gym.make + numpy Q)": [], "capframe Q-learning": [],
-            "capframe rlc (Q + estimation)": [], "capframe rlc, policy + vision": []}
+            "capframe rlc (Q + estimation)": [], "capframe rlc, policy + vision": [],
+            "capframe rlc, recommended estimator": []}
     for rep in range(args.repeats):  # interleaved, so drifts in machine load hit all alike
         rows["baseline (gym.make + numpy Q)"].append(baseline(args.steps, rep))
         rows["capframe Q-learning"].append(capframe_plain(args.steps, rep))
         rows["capframe rlc (Q + estimation)"].append(capframe_rlc(args.steps, rep))
         rows["capframe rlc, policy + vision"].append(capframe_rlc(args.steps, rep, True))
+        rows["capframe rlc, recommended estimator"].append(
+            capframe_rlc(args.steps, rep, recommended=True))
     base = np.median(rows["baseline (gym.make + numpy Q)"])
     out = {}
     for name, v in rows.items():

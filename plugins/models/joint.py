@@ -120,11 +120,14 @@ class JointCapabilityModel(CapabilityModel):
                 return False
         f = self.forgetting
         m_ll = max(ll)
+        base = self._log_list
+        if self.change_rate > 0.0:
+            base = self._predict_small(base)
         if f > 0.0:
             g = 1.0 - f
-            new = [g * b + f * p + (v - m_ll) for b, p, v in zip(self._log_list, self._prior_list, ll)]
+            new = [g * b + f * p + (v - m_ll) for b, p, v in zip(base, self._prior_list, ll)]
         else:
-            new = [b + (v - m_ll) for b, v in zip(self._log_list, ll)]
+            new = [b + (v - m_ll) for b, v in zip(base, ll)]
         m = max(new)
         if not m > -math.inf:
             return False
@@ -136,6 +139,19 @@ class JointCapabilityModel(CapabilityModel):
         self._log = np.array(self._log_list)
         self._marg = None
         return True
+
+    def _predict_small(self, base: list[float]) -> list[float]:
+        """:meth:`_predict` on a list (a finite belief, no combination ruled out)."""
+        h = self.change_rate
+        top = max(base)
+        p = [math.exp(b - top) for b in base]
+        keep = 1.0 - h
+        for j, pi in enumerate(self._stationary):
+            bit = 1 << j
+            on, off = h * pi, h * (1.0 - pi)
+            p = [keep * x + (on if i & bit else off) * (x + p[i ^ bit])
+                 for i, x in enumerate(p)]
+        return [math.log(x) + top for x in p]
 
     def _predict(self, base: np.ndarray) -> np.ndarray:
         """The change step: with probability ``change_rate`` each capability, independently,
@@ -153,7 +169,7 @@ class JointCapabilityModel(CapabilityModel):
             return np.log(p)
 
     def update(self, log_likelihood: np.ndarray) -> None:
-        if self._small and not self.change_rate and isinstance(log_likelihood, np.ndarray) and \
+        if self._small and isinstance(log_likelihood, np.ndarray) and \
                 log_likelihood.shape == self._log.shape:
             if self._update_small(log_likelihood.tolist()):
                 return

@@ -188,3 +188,17 @@ def test_an_untested_capability_drifts_back_to_its_prior_and_ruled_out_stays_out
     for _ in range(100):
         model.update(np.array([-1.0, 0.0, 0.0, 5.0]))
     assert np.isneginf(model.log_probabilities[3])
+
+
+def test_the_small_pure_python_change_step_equals_the_numpy_one():
+    space = CapabilitySpace(("a", "b", "c"))
+    rng = np.random.default_rng(1)
+    prior = space.independent_log_prior([0.8, 0.3, 0.6])
+    small = JointCapabilityModel(space, prior, change_rate=0.01)
+    vector = JointCapabilityModel(space, prior, change_rate=0.01)
+    vector._small = False  # the numpy path of large k
+    for _ in range(50):
+        ll = rng.normal(size=8) * 3
+        small.update(ll)
+        vector.update(ll)
+    np.testing.assert_allclose(small.log_probabilities, vector.log_probabilities, atol=1e-12)
