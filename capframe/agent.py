@@ -57,12 +57,14 @@ class AgentParams:
     """l: evidence pairs per posterior update."""
     probe: float = attrs.field(default=0.1, validator=unit_interval)
     """A way back from a wrong mask (``rlc``, ``rlc-kexp``): the probability that an
-    exploratory step tries a *masked* action instead, ``probe / (1 + probes / probe_decay)``
-    (decaying with the probes made so far, never quite to 0), the action drawn with weight
-    the uncertainty (binary entropy) of its requirement being met under the current
-    marginals, so the least certain capability is tested first. Its outcome is evidence
-    (outcome source); as an exploratory step it is never policy evidence. 0: never (the
-    paper)."""
+    exploratory step tries a *masked* (valid) action instead, ``probe / (1 + probes /
+    probe_decay)`` (decaying with the probes made so far, never quite to 0). Only where
+    trying it can tell something (``Session.informativeness``: the outcome source's
+    measure of how differently the simulated persons respond there, at least 0.05), the
+    action drawn with weight that times the uncertainty (binary entropy) of its requirement
+    being met under the current marginals, so the least certain capability is tested first.
+    Its outcome is evidence (outcome source); as an exploratory step it is never policy
+    evidence. 0: never (the paper)."""
     probe_decay: int = attrs.field(default=200, validator=at_least_one)
     """Probes after which the probing probability has halved."""
     evidence_min_visits: int = attrs.field(default=0, validator=non_negative)
@@ -165,13 +167,16 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                 informative = True
             if session is not None and (informative or observe_all) and \
                     (not explore or observe_all):
+                # a greedy pair of a state not yet improved (evidence_min_visits) reaches
+                # the sources that read exploratory steps as one, never the others
                 if outcomes:
                     done = session.observe(s, a, explore or not informative, choices,
                                            cues() if cues else None, next_observation=s2,
                                            reward=r, terminated=terminated,
                                            truncated=truncated)
                 else:
-                    done = session.observe(s, a, False, choices, cues() if cues else None)
+                    done = session.observe(s, a, explore or not informative, choices,
+                                           cues() if cues else None)
                 if done:
                     enabled = session.enabled_actions
                     updates += 1

@@ -13,6 +13,11 @@ action never zeroes a hypothesis:
 Defaults: ``temperature = 1`` (in reward units: an action worth one step less is e times
 less likely) and ``epsilon = 0.05``.
 
+Which pairs count (``repeats``): ``every`` (default, Eq. 4), ``once`` (a state's choice
+once until it changes) or ``learned`` (only choices that differ from the initial policy's,
+scored as a preference over the inherited choice; capframe's recommended estimator, see
+:class:`PolicyEvidenceParams`).
+
 Three variants (``variant``) of what a combination predicts once actions are masked:
 
 * ``paper`` (the reproduction setting): ``pi*(. | s, c)`` over *all* actions. Once an
@@ -202,7 +207,8 @@ class PolicyEvidence(EvidenceSource):
         acts = batch.actions[rows]
         diff = (q[:, r, acts] - q[:, r, np.array(refs)]) / self.params.temperature
         eps = self.params.epsilon
-        ll = np.log((1.0 - eps) / (1.0 + np.exp(-diff)) + eps / 2.0)  # (C, r)
+        sigmoid = 0.5 * (1.0 + np.tanh(0.5 * diff))  # 1 / (1 + exp(-diff)), no overflow
+        ll = np.log((1.0 - eps) * sigmoid + eps / 2.0)  # (C, r)
         if self.params.variant == "masked-combination":
             avail = np.array([self._available(batch.enabled[i]) for i in rows])
             idx = np.arange(n_comb)[:, None] & avail[None, :]
