@@ -324,3 +324,34 @@ def test_policy_once_counts_a_choice_until_it_changes_learned_only_what_changed(
     want = np.log(0.95 / (1 + np.exp(-diff)) + 0.025)
     assert np.allclose(got, want)
     assert np.allclose(learned.log_likelihood(pair(0, 5)), 0.0)  # once per change
+
+
+def test_cli_refuses_a_missing_model_and_an_old_bank_with_exit_2(tmp_path):
+    from click.testing import CliRunner
+
+    from capframe.cli import main
+    from capframe.config import config_from_mapping
+    from capframe.experiment import pretrain
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[task]\nname = "manipulation"\n[[evidence]]\nname = "outcome"\n'
+                   'model = "task"\n')
+    result = CliRunner().invoke(main, ["run", str(bad), "--out", str(tmp_path / "a")])
+    assert result.exit_code == 2 and "transition_model" in result.stderr
+    assert not (tmp_path / "a").exists()
+
+    text = ('[experiment]\ntrials = 1\nepisodes = 5\n[task]\nname = "navigation"\n'
+            '[pretrain]\nepisodes = 20\n[[evidence]]\nname = "outcome"\nmodel = "counts"\n')
+    good = tmp_path / "counts.toml"
+    good.write_text(text)
+    import tomllib
+
+    bank = pretrain(config_from_mapping(tomllib.loads(text)), workers=1)
+    assert bank.outcomes is not None and bank.outcomes.total > 0
+    bank.outcomes = None  # a bank from before the counts
+    bank.save(tmp_path / "old.npz")
+    result = CliRunner().invoke(main, ["run", str(good), "--out", str(tmp_path / "b"),
+                                       "--bank", str(tmp_path / "old.npz")])
+    assert result.exit_code == 2, result.output
+    assert "without outcome counts" in result.stderr and "Pre-train again" in result.stderr
+    assert not (tmp_path / "b" / "parts").exists()  # nothing started
