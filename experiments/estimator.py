@@ -103,6 +103,7 @@ def metrics(summary: dict) -> dict[str, Any]:
             "lowest_present": min(present.values()) if present else None,
             "lowest_absent": min(absent.values()) if absent else None,
             "all_right_at_end": e["runs_all_right_at_end"],
+            "median_pairs_to_right": e["median_steps_until_right_for_good"],
             "pairs_to_right": {c: d["median_steps"] for c, d in e["by_combination"].items()},
             "right_at_end_by_person": {c: d["right_at_end"]
                                        for c, d in e["by_combination"].items()},
@@ -110,8 +111,25 @@ def metrics(summary: dict) -> dict[str, Any]:
     return out
 
 
+def summary_table(results: dict[str, dict]) -> str:
+    """The README's table: paper against capframe, per agent."""
+    lines = ["| estimator | agent | present right (lowest) | absent right (lowest) | "
+             "pairs until right (median) "
+             "| early return |", "|---|---|---|---|---|---|"]
+    for name in ("paper", "capframe"):
+        for agent, m in results.get(name, {}).items():
+            mean, half = m["early_return"]
+            pairs = m.get("median_pairs_to_right")
+            lines.append(
+                f"| {name} | {agent} | {min(m['present'].values()):.2f} | "
+                f"{min(m['absent'].values()):.2f} | "
+                f"{'never' if pairs is None else f'{pairs:.0f}'} | {mean:.1f} ± {half:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(task: str, results: dict[str, dict], walls: dict[str, float]) -> str:
-    lines = [f"### {task}", "",
+    lines = [f"### {task}", "", summary_table(results),
+             "Per setting and capability:", "",
              "| setting | agent | early return | present right (lowest) | absent right "
              "(lowest) | all right at end | wall time |", "|---|---|---|---|---|---|---|"]
 
