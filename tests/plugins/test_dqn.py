@@ -366,6 +366,9 @@ def test_the_conditioned_bank_round_trip_and_refusals(conditioned_bank, tmp_path
     back = load_bank(cfg, path)
     assert isinstance(back, ConditionedBank)
     np.testing.assert_array_equal(back.values(range(504)), bank.values(range(504)))
+    # the counts of what the simulated persons did travel with the one network
+    assert back.outcomes is not None and back.outcomes.counts == bank.outcomes.counts
+    assert {k[0] for k in bank.outcomes.counts} == set(range(4))  # every person seen
     other = attrs.evolve(cfg, learner=attrs.evolve(
         cfg.learner, params=attrs.evolve(cfg.learner.params, hidden=(8,))))
     with pytest.raises(CheckpointError, match="learner_params: saved"):
@@ -397,12 +400,13 @@ def test_safetensors_files_are_checked_like_npz(tmp_path):
         load_arrays(path)
 
 
-def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tmp_path):
+@pytest.mark.parametrize("config", ["navigation-dqn-paper.toml", "navigation-dqn.toml"])
+def test_the_navigation_experiment_runs_with_dqn_by_changing_the_learner_name(tmp_path, config):
     from capframe.config import load_config
     from capframe.experiment import run_experiment
 
     for name in ("dqn", "dqn-conditioned"):
-        cfg = load_config(ROOT / "configs" / "navigation-dqn-paper.toml", overrides={
+        cfg = load_config(ROOT / "configs" / config, overrides={
             "learner.name": name, "learner.hidden": [16], "learner.learning_starts": 50,
             "pretrain.episodes": 3, "experiment.trials": 1, "experiment.episodes": 3,
             "experiment.combinations": ["none", "fast+open"]})
