@@ -355,3 +355,46 @@ def test_cli_refuses_a_missing_model_and_an_old_bank_with_exit_2(tmp_path):
     assert result.exit_code == 2, result.output
     assert "without outcome counts" in result.stderr and "Pre-train again" in result.stderr
     assert not (tmp_path / "b" / "parts").exists()  # nothing started
+
+
+# -- properties ----------------------------------------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+records = st.lists(st.tuples(st.integers(0, 3), st.integers(0, 4), st.integers(0, 2),
+                             st.integers(0, 4), st.sampled_from([-1.0, 0.0, 5.0]),
+                             st.booleans()), min_size=1, max_size=60)
+steps = st.lists(st.tuples(st.integers(0, 5), st.integers(0, 2), st.integers(0, 5),
+                           st.sampled_from([-1.0, 0.0, 5.0, 7.5]), st.booleans()),
+                 min_size=1, max_size=30)
+
+
+@settings(max_examples=60, deadline=None)
+@given(records, steps, st.floats(0.01, 0.5), st.booleans())
+def test_any_counts_give_a_proper_bounded_predictive(recs, batch_steps, lapse, adapt):
+    counts = OutcomeCounts(4)
+    for r in recs:
+        counts.record(*r)
+    table = OutcomeTable.from_counts(counts, 3, reward=True)
+    params = OutcomeEvidenceParams(model="counts", lapse=lapse, adapt=adapt)
+    for sa, (cols, totals, pooled) in table.entries.items():
+        for c in range(4):  # seen outcomes plus the novel mass sum to one
+            total = sum(predictive(table, params, c, sa, k) for k in cols)
+            total += predictive(table, params, c, sa, ("novel",))
+            assert total == pytest.approx(1.0)
+    src = OutcomeEvidence(params)
+    src.table, src._online, src._n, src._info = table, {}, 4, {}
+    s, a, s2, r, t = zip(*batch_steps)
+    batch = EvidenceBatch.of(list(s), list(a), np.ones((len(s), 3), bool),
+                             next_observations=list(s2), rewards=list(r), terminated=list(t))
+    ll = src.log_likelihood(batch)
+    assert ll.shape == (4,) and np.isfinite(ll).all()
+    # one step moves the log-odds of two combinations by at most about log(1 / lapse) plus
+    # what the pool allows: every predictive lies in [lapse * pool, 1]
+    assert (ll <= 1e-9).all()
+    model = JointCapabilityModel(NavigationTask().capability_space)
+    model.update(ll)
+    assert np.isfinite(model.log_probabilities).all()
+    for sa in table.entries:
+        assert 0.0 <= src.informativeness(sa // 3, sa % 3) <= 1.0
