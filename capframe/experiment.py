@@ -485,5 +485,9 @@ def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str)
             "evidence": [{"name": c.name, **attrs.asdict(c.params),
                           "fusion": {"enabled": c.enabled, "weight": c.weight}}
                          for c in cfg.evidence],
+            "person": {
+                "task": None if cfg.person.task_params is None
+                else attrs.asdict(cfg.person.task_params),
+                "changes": [attrs.asdict(c) for c in cfg.person.changes]},
         },
     }
