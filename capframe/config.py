@@ -184,8 +184,8 @@ class Component:
 
 def recommended_evidence() -> list[dict[str, Any]]:
     """The ``[[evidence]]`` of a config that names none: capframe's recommended estimator,
-    outcome evidence with the policy evidence counted once per choice (see
-    docs/estimator.md). The paper's estimator is ``[[evidence]] name = "policy"`` with
+    outcome evidence at every step and policy evidence from learned choices only, tempered
+    to a twentieth (docs/estimator.md measures why). The paper's estimator is ``[[evidence]] name = "policy"`` with
     ``variant = "paper"`` and ``repeats = "every"`` (``configs/*-paper.toml``)."""
     return [{"name": "outcome"},
             {"name": "policy", "repeats": "learned", "variant": "masked-combination",

@@ -147,7 +147,8 @@ class OutcomeTable:
     @classmethod
     def from_counts(cls, counts, n_actions: int, reward: bool) -> "OutcomeTable":
         table = cls(counts.n_combinations, n_actions, "state-reward" if reward else "state")
-        for (c, s, a, s2, r, t), n in counts.counts.items():
+        # sorted: the same table whether the counts were just recorded or loaded from a file
+        for (c, s, a, s2, r, t), n in sorted(counts.counts.items()):
             table.add(c, s * n_actions + a, table.key(s2, r, t), float(n))
         return table.freeze()
 
@@ -221,7 +222,13 @@ class OutcomeEvidence(EvidenceSource):
             models = []
             for c in range(space.n_combinations):
                 sim = _simulated_person(context, c)
-                models.append(sim.transition_model())
+                model = sim.transition_model()
+                if model is None:
+                    raise ConfigError(
+                        f"evidence 'outcome' with model = \"{self.params.model}\": "
+                        f"{type(task).__name__}.transition_model() returned None for "
+                        f"{space.combination_name(c)!r}; use model = \"counts\"")
+                models.append(model)
             table = OutcomeTable.from_models(models, n_actions, p.strength)
         else:
             counts = getattr(bank, "outcomes", None) if bank is not None else None
