@@ -18,7 +18,8 @@ the term back, for every step, exploratory ones included (Alg. 1 drops explorato
 * ``counts``: what the simulated persons did in pre-training (the bank records every
   transition of every combination, :mod:`capframe.outcomes`, whatever learner it holds).
   The outcome is ``(s', r, terminated)`` (``reward = false``: ``(s', terminated)``).
-* ``auto`` (default): ``task`` when the task declares a model, else ``counts``.
+* ``auto`` (default): ``task`` when the task declares a model (and it returns one for
+  these parameters), else ``counts``.
 
 **The predictive** is a Dirichlet-multinomial per ``(s, a)`` and combination, with a prior
 shared across combinations (the pooled counts), and updated by the online person's own
@@ -212,6 +213,7 @@ class OutcomeEvidence(EvidenceSource):
         if cache is not None and cache_key in cache:
             return cache[cache_key]
         n_actions = context.n_actions
+        table = None
         if kind == "task":
             if not _declares_model(task):
                 raise ConfigError(
@@ -221,16 +223,19 @@ class OutcomeEvidence(EvidenceSource):
             space = context.capability_space
             models = []
             for c in range(space.n_combinations):
-                sim = _simulated_person(context, c)
-                model = sim.transition_model()
+                model = _simulated_person(context, c).transition_model()
                 if model is None:
+                    if p.model == "auto":  # declared but not for these parameters: counts
+                        models = None
+                        break
                     raise ConfigError(
-                        f"evidence 'outcome' with model = \"{self.params.model}\": "
+                        f"evidence 'outcome' with model = \"task\": "
                         f"{type(task).__name__}.transition_model() returned None for "
-                        f"{space.combination_name(c)!r}; use model = \"counts\"")
+                        f"{space.combination_name(c)!r}; use model = \"counts\" or \"auto\"")
                 models.append(model)
-            table = OutcomeTable.from_models(models, n_actions, p.strength)
-        else:
+            if models is not None:
+                table = OutcomeTable.from_models(models, n_actions, p.strength)
+        if table is None:
             counts = getattr(bank, "outcomes", None) if bank is not None else None
             if counts is None:
                 where = "no policy bank" if bank is None else "a policy bank without outcome " \
