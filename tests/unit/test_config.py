@@ -257,3 +257,15 @@ def test_a_validator_that_reads_another_field_is_left_to_the_constructor():
     assert parse_attrs(Range, {"lo": 0.5, "hi": 2.0}, "r") == Range(0.5, 2.0)
     with pytest.raises(ConfigError, match=r"r: hi must exceed lo \(3.0\), got 2.0"):
         parse_attrs(Range, {"lo": 3.0, "hi": 2.0}, "r")
+
+
+@pytest.mark.parametrize("dqn, quick", [("navigation-dqn.toml", "navigation-quick.toml"),
+                                        ("navigation-dqn-paper.toml",
+                                         "navigation-quick-paper.toml")])
+def test_the_dqn_configs_differ_from_the_quick_ones_only_in_the_learner(dqn, quick):
+    a, b = load_config(ROOT / "configs" / dqn), load_config(ROOT / "configs" / quick)
+    assert (a.seed, a.experiment, a.agent, a.pretrain, a.task, a.capability_model) == \
+        (b.seed, b.experiment, b.agent, b.pretrain, b.task, b.capability_model)
+    assert [(c.name, c.params, c.weight) for c in a.evidence] == \
+        [(c.name, c.params, c.weight) for c in b.evidence]
+    assert a.learner.name == "dqn" and b.learner.name == "tabular-q"
