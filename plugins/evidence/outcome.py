@@ -92,6 +92,13 @@ class OutcomeEvidenceParams:
     sequential marginal likelihood; see the module docstring)."""
     reward: bool = True
     """``model = counts`` only: the reward is part of the outcome."""
+    pool_equal: bool = False
+    """``model = counts`` only: per ``(s, a)`` and capability, merge the counts of every two
+    combinations that differ only in that capability when a Dirichlet-multinomial Bayes
+    factor finds one shared outcome distribution likelier than two. Combinations that
+    behave alike then predict alike, so the sampling noise of their counts is no evidence;
+    a capability that no outcome depends on stays at its prior instead of drifting with
+    that noise (off by default: docs/estimator.md measures it)."""
 
     def config_problems(self, task) -> list[str]:
         """What this configuration needs of ``task`` and it lacks (checked before anything
@@ -146,12 +153,69 @@ class OutcomeTable:
         return self
 
     @classmethod
-    def from_counts(cls, counts, n_actions: int, reward: bool) -> "OutcomeTable":
+    def from_counts(cls, counts, n_actions: int, reward: bool, *, pool_equal: bool = False,
+                    alpha: float = 1.0, beta: float = 1.0) -> "OutcomeTable":
         table = cls(counts.n_combinations, n_actions, "state-reward" if reward else "state")
         # sorted: the same table whether the counts were just recorded or loaded from a file
         for (c, s, a, s2, r, t), n in sorted(counts.counts.items()):
             table.add(c, s * n_actions + a, table.key(s2, r, t), float(n))
+        if pool_equal:
+            table.merge_equal(alpha, beta)
         return table.freeze()
+
+    def merge_equal(self, alpha: float, beta: float) -> None:
+        """``pool_equal`` (see :class:`OutcomeEvidenceParams`), on the unfrozen table: at
+        each ``(s, a)``, two combinations that differ in one capability are linked when one
+        shared Dirichlet-multinomial explains their counts better than two (a Bayes factor
+        above 1, the shared prior ``alpha * pool``); every connected group of combinations
+        then predicts from its summed counts."""
+        n_comb = self.n_combinations
+        k = n_comb.bit_length() - 1
+        lgamma = math.lgamma
+        for cols, totals, pooled in self.entries.values():
+            keys = list(cols)
+            prior = [alpha * cols[o][1][0] / (pooled[0] + beta) for o in keys]
+            a_sum = alpha * pooled[0] / (pooled[0] + beta)  # the novel mass has no counts
+
+            def log_dm(vec):
+                out = lgamma(a_sum) - lgamma(a_sum + sum(vec))
+                for a_o, n_o in zip(prior, vec):
+                    if n_o:
+                        out += lgamma(a_o + n_o) - lgamma(a_o)
+                return out
+
+            vectors = [[cols[o][0][c] for o in keys] for c in range(n_comb)]
+            alone = [log_dm(v) for v in vectors]
+            group = list(range(n_comb))
+
+            def root(c):
+                while group[c] != c:
+                    group[c] = group[group[c]]
+                    c = group[c]
+                return c
+
+            for c0 in range(n_comb):
+                for j in range(k):
+                    c1 = c0 | 1 << j
+                    if c1 == c0:
+                        continue
+                    merged = [x + y for x, y in zip(vectors[c0], vectors[c1])]
+                    if log_dm(merged) > alone[c0] + alone[c1]:
+                        group[root(c1)] = root(c0)
+            members: dict[int, list[int]] = {}
+            for c in range(n_comb):
+                members.setdefault(root(c), []).append(c)
+            for same in members.values():
+                if len(same) < 2:
+                    continue
+                total = sum(totals[c] for c in same)
+                for o in keys:
+                    col = cols[o][0]
+                    summed = sum(col[c] for c in same)
+                    for c in same:
+                        col[c] = summed
+                for c in same:
+                    totals[c] = total
 
     @classmethod
     def from_models(cls, models, n_actions: int, strength: float) -> "OutcomeTable":
@@ -207,7 +271,8 @@ class OutcomeEvidence(EvidenceSource):
                 "none")
         kind = self._model_kind(context)
         p = self.params
-        cache_key = ("outcome-table", kind, p.strength, p.reward)
+        cache_key = ("outcome-table", kind, p.strength, p.reward, p.pool_equal, p.alpha,
+                     p.beta)
         bank = context.bank
         cache = getattr(bank, "cache", None) if bank is not None else None
         if cache is not None and cache_key in cache:
@@ -249,7 +314,9 @@ class OutcomeEvidence(EvidenceSource):
                 raise ConfigError(f"outcome counts cover {counts.n_combinations} "
                                   f"combinations, the task "
                                   f"{context.capability_space.n_combinations}")
-            table = OutcomeTable.from_counts(counts, n_actions, p.reward)
+            table = OutcomeTable.from_counts(counts, n_actions, p.reward,
+                                             pool_equal=p.pool_equal, alpha=p.alpha,
+                                             beta=p.beta)
         if cache is not None:
             cache[cache_key] = table
         return table

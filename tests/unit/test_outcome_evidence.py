@@ -398,3 +398,33 @@ def test_any_counts_give_a_proper_bounded_predictive(recs, batch_steps, lapse, a
     assert np.isfinite(model.log_probabilities).all()
     for sa in table.entries:
         assert 0.0 <= src.informativeness(sa // 3, sa % 3) <= 1.0
+
+
+def test_pool_equal_merges_combinations_that_behave_alike_and_keeps_those_that_differ():
+    """Persons 0 and 1 (bit 0 irrelevant, as `color` for a person who cannot swap) flip the
+    same coin; persons 2 and 3 differ. pool_equal: 0 and 1 predict alike (no evidence
+    between them from any outcome), 2 and 3 still apart."""
+    rng = random.Random(3)
+    counts = OutcomeCounts(4)
+    for c in range(4):
+        for _ in range(60):
+            if c < 2:
+                s2 = rng.choice((1, 2))
+            else:
+                s2 = 1 if (c == 2) == (rng.random() < 0.9) else 2
+            counts.record(c, 0, 0, s2, -1.0, False)
+    plain = OutcomeTable.from_counts(counts, 9, reward=True)
+    merged = OutcomeTable.from_counts(counts, 9, reward=True, pool_equal=True)
+    cols, totals, _ = merged.entries[0]
+    for o, (col, _m) in cols.items():
+        assert col[0] == col[1]  # one distribution for the two alike
+        assert col[2] != col[3]
+    assert totals[0] == totals[1] == 120.0
+    assert plain.entries[0][0] != cols  # without it they differ by noise
+    src = OutcomeEvidence(OutcomeEvidenceParams(model="counts", pool_equal=True))
+    src.table, src._online, src._n = merged, {}, 4
+    batch = EvidenceBatch.of([0] * 50, [0] * 50, np.ones((50, 9), bool),
+                             next_observations=[rng.choice((1, 2)) for _ in range(50)],
+                             rewards=[-1.0] * 50, terminated=[False] * 50)
+    ll = src.log_likelihood(batch)
+    assert ll[0] == pytest.approx(ll[1]) and abs(ll[2] - ll[3]) > 1.0
