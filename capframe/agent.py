@@ -14,10 +14,10 @@ All three start from the same value function, taken from the policy bank (``init
 
 from __future__ import annotations
 
+import math
 import random
 
 import attrs
-import numpy as np
 
 from capframe.bank import PolicyBank
 from capframe.interfaces import Learner, Task
@@ -113,7 +113,6 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
     probes = 0
     masked_cache: dict = {}
     observe_all = session is not None and session.wants_exploratory
-    outcomes = session is not None and session.wants_outcomes
     estimates = []
     if session is not None:
         estimates.append((0, tuple(float(m) for m in session.marginals)))
@@ -165,18 +164,14 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
                 informative = n_s >= min_visits
             else:
                 informative = True
-            if session is not None and (informative or observe_all) and \
-                    (not explore or observe_all):
-                # a greedy pair of a state not yet improved (evidence_min_visits) reaches
-                # the sources that read exploratory steps as one, never the others
-                if outcomes:
-                    done = session.observe(s, a, explore or not informative, choices,
-                                           cues() if cues else None, next_observation=s2,
-                                           reward=r, terminated=terminated,
-                                           truncated=truncated)
-                else:
-                    done = session.observe(s, a, explore or not informative, choices,
-                                           cues() if cues else None)
+            # a greedy pair is evidence for every source; an exploratory step (or a greedy
+            # pair of a state not yet improved, evidence_min_visits) only for the sources
+            # that read exploratory steps
+            evidence = informative and not explore
+            if session is not None and (evidence or observe_all):
+                done = session.observe(s, a, not evidence, choices, cues() if cues else None,
+                                       next_observation=s2, reward=r, terminated=terminated,
+                                       truncated=truncated)
                 if done:
                     enabled = session.enabled_actions
                     updates += 1
@@ -204,6 +199,11 @@ def run_online(task: Task, learner: Learner, session: Session | None, bank: Poli
     return OnlineResult(returns, estimates, total_steps)
 
 
+PROBE_MIN_INFORMATIVENESS = 0.05
+"""A masked action is probed in a state only where the simulated persons' outcomes of it
+differ by at least this much (total variation): elsewhere its outcome tells nothing."""
+
+
 def _probe(session: Session, state, enabled, valid_of, cache: dict, rand) -> int | None:
     """A masked (and valid) action to try in ``state``, drawn with weight the uncertainty of
     its requirement being met (binary entropy under the current marginals, plus a little, so
@@ -223,12 +223,12 @@ def _probe(session: Session, state, enabled, valid_of, cache: dict, rand) -> int
     info = [session.informativeness(state, a) for a in masked]
     if max(info) < PROBE_MIN_INFORMATIVENESS:
         return None
-    marg = session.marginals
+    marg = session.marginals.tolist()
     req = session.requirements
     weights = []
     for a, v in zip(masked, info):
-        p = float(np.prod(marg[req[a]]))
-        h = 0.0 if p <= 0.0 or p >= 1.0 else -(p * np.log(p) + (1 - p) * np.log(1 - p))
+        p = math.prod(m for m, needed in zip(marg, req[a]) if needed)
+        h = 0.0 if p <= 0.0 or p >= 1.0 else -(p * math.log(p) + (1 - p) * math.log(1 - p))
         weights.append((h + 0.01) * v)
     u = rand() * sum(weights)
     for a, w in zip(masked, weights):
@@ -236,11 +236,6 @@ def _probe(session: Session, state, enabled, valid_of, cache: dict, rand) -> int
         if u <= 0.0:
             return a
     return masked[-1]
-
-
-PROBE_MIN_INFORMATIVENESS = 0.05
-"""A masked action is probed in a state only where the simulated persons' outcomes of it
-differ by at least this much (total variation): elsewhere its outcome tells nothing."""
 
 
 def _available_actions(task: Task):

@@ -22,7 +22,7 @@ Three variants (``variant``) of what a combination predicts once actions are mas
 
 * ``paper`` (the reproduction setting): ``pi*(. | s, c)`` over *all* actions. Once an
   action is masked the learner picks among fewer, and scoring that choice against a policy
-  that would have taken the masked action confirms the mask (DESIGN.md §1).
+  that would have taken the masked action confirms the mask (the self-confirming mask).
 * ``renormalised``: ``pi*(. | s, c)`` renormalised over the actions enabled when the choice
   was made.
 * ``masked-combination``: a robot that may not use the masked actions behaves, under
@@ -134,16 +134,20 @@ class PolicyEvidence(EvidenceSource):
     def _new_choices(self, batch: EvidenceBatch) -> EvidenceBatch | None:
         """``repeats = once``: the pairs whose action differs from the last one counted in
         their state (None: no such pair)."""
+        keep = list(self._changed_choices(batch))
+        if not keep:
+            return None
+        return batch if len(keep) == len(batch) else batch.subset(keep)
+
+    def _changed_choices(self, batch: EvidenceBatch):
+        """Indices of the pairs whose action differs from the last one seen in their state
+        (each remembered as the state's latest choice)."""
         last = self._last
-        keep = []
         for i, (s, a) in enumerate(zip(batch.observations, batch.actions.tolist())):
             key = int(s) if isinstance(s, (int, np.integer)) else s
             if last.get(key) != a:
                 last[key] = a
-                keep.append(i)
-        if not keep:
-            return None
-        return batch if len(keep) == len(batch) else batch.subset(keep)
+                yield i
 
     def _table(self, mask: np.ndarray | None) -> np.ndarray | None:
         """For a tabular bank: ``log pi*`` for every state under one action mask, cached
@@ -188,14 +192,11 @@ class PolicyEvidence(EvidenceSource):
             raise ConfigError("policy evidence repeats = \"learned\" needs the learner's "
                               "initial policy (EvidenceContext.initial_policy; "
                               "Session.from_task(..., initial_policy=...))")
-        last = self._last
         rows, refs = [], []
-        for i, (s, a) in enumerate(zip(batch.observations, batch.actions.tolist())):
-            key = int(s) if isinstance(s, (int, np.integer)) else s
-            if last.get(key) == a:
-                continue
-            last[key] = a
-            a0 = init.greedy_action(s, np.flatnonzero(batch.enabled[i]).tolist())
+        for i in self._changed_choices(batch):
+            a = int(batch.actions[i])
+            a0 = init.greedy_action(batch.observations[i],
+                                    np.flatnonzero(batch.enabled[i]).tolist())
             if a0 != a:
                 rows.append(i)
                 refs.append(a0)

@@ -3,7 +3,7 @@
 Observations are the task's discrete state indices (``Task.n_discrete_states``,
 ``Task.discretize``); the task documents its own discretisation. The table is a list of
 Python lists: for tasks of a few hundred states, per-step numpy calls on 9-element rows cost
-more than the whole update (DESIGN.md §4), while :meth:`state_dict` gives a numpy array.
+more than the whole update, while :meth:`state_dict` gives a numpy array.
 
 Update (Watkins)::
 

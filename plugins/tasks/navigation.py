@@ -156,7 +156,7 @@ class NavigationTask(Task):
             dtype=np.float32,
         )
         # Precomputed move table: (cell, door bits, action) -> (cell, units moved); the
-        # inner loop is then a list lookup (DESIGN.md §4).
+        # inner loop is then a list lookup, not per-step numpy calls.
         free = [[_cell(x, y) != "#" for y in range(HEIGHT)] for x in range(WIDTH)]
         door_at = {d: i for i, d in enumerate(DOORS)}
         self._moves = []
