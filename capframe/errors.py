@@ -7,8 +7,13 @@ class CapframeError(Exception):
     """Base class of every error capframe raises on purpose."""
 
 
+MAX_LISTED_PROBLEMS = 50
+"""An error message lists at most this many problems, then how many more there are."""
+
+
 class ConfigError(CapframeError, ValueError):
-    """A configuration is invalid. ``problems`` lists every problem found, not just the first."""
+    """A configuration is invalid. ``problems`` lists every problem found, not just the first
+    (the message shows the first :data:`MAX_LISTED_PROBLEMS`)."""
 
     def __init__(self, problems: list[str] | str, source: str | None = None):
         if isinstance(problems, str):
@@ -19,8 +24,11 @@ class ConfigError(CapframeError, ValueError):
         if len(self.problems) == 1:
             msg = f"{where}{self.problems[0]}"
         else:
-            lines = "\n".join(f"  - {p}" for p in self.problems)
-            msg = f"{where}{len(self.problems)} problems:\n{lines}"
+            shown = self.problems[:MAX_LISTED_PROBLEMS]
+            lines = "\n".join(f"  - {p}" for p in shown)
+            more = len(self.problems) - len(shown)
+            tail = f"\n  ... and {more} more problem(s)" if more else ""
+            msg = f"{where}{len(self.problems)} problems:\n{lines}{tail}"
         super().__init__(msg)
 
 
