@@ -1,6 +1,6 @@
 """The torch DQN learners: learning a trivial task, determinism, checkpoints, masks, the
-hand-written gradient against autograd, the capability-conditioned bank, and ensembles
-(``learner.ensemble``: several DQNs per policy acting on their mean)."""
+capability-conditioned bank, and ensembles (``learner.ensemble``: several DQNs per policy
+acting on their mean). The hand-written gradient against autograd: test_dqn_network.py."""
 
 from __future__ import annotations
 
@@ -194,41 +194,6 @@ def test_learning_with_a_mask_converges_to_the_masked_target():
 def test_empty_next_mask_is_refused():
     with pytest.raises(ValueError, match="next_enabled is empty"):
         make().update(0, 0, 0.0, 1, False, False, next_enabled=[])
-
-
-def test_the_hand_written_step_equals_autograd_huber_adam_and_clipping():
-    for feats, huber, clip in ((None, 1.0, 10.0), ("task", 0.5, 0.05)):
-        task = NavigationTask()
-        p = attrs.evolve(SMALL, hidden=(16, 12), huber_delta=huber, max_grad_norm=clip,
-                         features="one-hot" if feats is None else "task", lr=0.01,
-                         learning_starts=10 ** 9)  # fill the buffer without training
-        lr = make(task, p)
-        rng = random.Random(0)
-        for _ in range(200):
-            lr.update(rng.randrange(504), rng.randrange(9), rng.uniform(-50, 50),
-                      rng.randrange(504), rng.random() < 0.1, False)
-        # torch's own machinery on a copy of the same parameters
-        names = lr._names()
-        ref = [torch.tensor(lr.state_dict()[n], requires_grad=True) for n in names]
-        opt = torch.optim.Adam(ref, lr=p.lr)
-        for _ in range(3):
-            s, a, s2, m, r, disc = lr._batch()
-            y = lr._targets(s2, m, r, disc)
-            x = lr._F[s] if lr._F is not None else None
-            h = ref[0][s] + ref[1] if x is None else x @ ref[0] + ref[1]
-            for j in range(2, len(ref), 2):
-                h = torch.relu(h) @ ref[j] + ref[j + 1]
-            loss = torch.nn.functional.huber_loss(h.gather(1, a[:, None])[:, 0], y,
-                                                  delta=huber)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(ref, clip)
-            opt.step()
-            lr._gradient(s, a, y)
-            lr._adam_step()
-        got = lr.state_dict()
-        for n, t in zip(names, ref):
-            np.testing.assert_allclose(got[n], t.detach().numpy(), rtol=1e-4, atol=1e-6)
 
 
 def test_params_validation_messages():
