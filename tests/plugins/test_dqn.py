@@ -18,6 +18,7 @@ torch = pytest.importorskip("torch")
 from capframe_plugins.learners.dqn import (
     DQN,
     ConditionedBank,
+    ConditionedView,
     DQNEnsemble,
     DQNParams,
     condition_codes,
@@ -322,6 +323,34 @@ def test_online_learning_starts_from_an_independent_copy(conditioned_bank):
     assert not np.array_equal(learner.action_values(0), bank.random_policy.action_values(0))
 
 
+def test_the_banks_policies_are_read_only_views_of_the_one_network(conditioned_bank,
+                                                                   tmp_path):
+    _, bank = conditioned_bank
+    view = bank.policies[2]
+    assert isinstance(view, ConditionedView) and view.master is bank.master
+    assert view.n_states == 504 and view.meta["slot"] == 2 and view.steps == bank.master.steps
+    assert view.visits == bank.master.visits[2 * 504:3 * 504]
+    with pytest.raises(TypeError, match="read-only view.*copy"):
+        view.update(0, 1, 5.0, 1, False, False)
+    with pytest.raises(TypeError, match="read-only view"):
+        view.load_state_dict(view.state_dict())
+    # its copy is an ordinary DQN over the base index with the same values and manifest
+    own = view.copy()
+    assert type(own) is DQN and own.n_states == 504 and own.meta == view.meta
+    np.testing.assert_array_equal(own.batch_action_values(range(504)),
+                                  view.batch_action_values(range(504)))
+    # a saved view loads into a plain DQN of the same manifest
+    view.save(tmp_path / "view.npz")
+    fresh = own.copy()
+    fresh.load_state_dict(_with_output_bias(own.copy(), 0.0).state_dict())
+    fresh.load(tmp_path / "view.npz")
+    np.testing.assert_array_equal(fresh.batch_action_values(range(504)),
+                                  view.batch_action_values(range(504)))
+    # the conditioned learner on its own is the unknown person's view, copied
+    alone = REG.get("learner", "dqn-conditioned").factory(SMALL, task=NavigationTask())
+    assert type(alone) is DQN and alone.meta["slot"] == 4 and alone.meta["conditioned"]
+
+
 def test_the_conditioned_bank_round_trip_and_refusals(conditioned_bank, tmp_path):
     from capframe.experiment import load_bank
 
@@ -390,8 +419,7 @@ def test_navigation_dqn_config_orders_returns_like_the_paper_and_finds_absent_ca
         tmp_path, name):
     """configs/navigation-dqn-paper.toml (docs/results/dqn.md): paper Fig. 2b's early ordering
     RLC k-exp > RLC > RL, every absent capability ends below d in every run, and rlc keeps
-    present ``fast`` in at least 9 of 10 runs, as tabular Q-learning does (measured: all 10
-    with both learners; 5 of 10 for ``dqn`` when the online copy waited 500 transitions)."""
+    present ``fast`` in at least 9 of 10 runs, as tabular Q-learning does."""
     from capframe.config import load_config
     from capframe.experiment import run_experiment
 
