@@ -13,10 +13,18 @@ from collections.abc import Iterable, Sequence
 import attrs
 import numpy as np
 
+from capframe.diagnostics import comma_hint
 from capframe.errors import ConfigError
 
 #: Largest number of capabilities the exact joint representation accepts (2**16 floats).
 MAX_EXACT_CAPABILITIES = 16
+
+
+def _names(value) -> tuple:
+    hint = comma_hint(value)
+    if hint:
+        raise ValueError(f"capability names: {hint}")
+    return tuple(value)
 
 
 def _check_names(instance, attribute, value):
@@ -41,7 +49,7 @@ def _check_names(instance, attribute, value):
 class CapabilitySpace:
     """``k`` named binary capabilities and the actions that require them."""
 
-    names: tuple[str, ...] = attrs.field(converter=tuple, validator=_check_names)
+    names: tuple[str, ...] = attrs.field(converter=_names, validator=_check_names)
     """Capability names, in bit order."""
 
     @property
@@ -102,12 +110,19 @@ class CapabilitySpace:
 
     def has(self, index: int, name: str) -> bool:
         """Whether combination ``index`` includes capability ``name``."""
-        return bool(index >> self.names.index(name) & 1)
+        try:
+            return bool(index >> self.names.index(name) & 1)
+        except ValueError:
+            raise ConfigError(f"unknown capability {name!r}; capabilities are "
+                              f"{list(self.names)}") from None
 
     def requirement_matrix(self, requirements: Sequence[Iterable[str]]) -> np.ndarray:
         """``(n_actions, k)`` bool matrix from each action's required capability names ``C(a)``."""
         out = np.zeros((len(requirements), self.k), dtype=bool)
         for a, req in enumerate(requirements):
+            hint = comma_hint(req)
+            if hint:
+                raise ConfigError(f"the requirements of action {a}: {hint}")
             for n in req:
                 if n not in self.names:
                     raise ConfigError(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 
 class CapframeError(Exception):
     """Base class of every error capframe raises on purpose."""
@@ -34,6 +36,19 @@ class ConfigError(CapframeError, ValueError):
 
 class PluginError(CapframeError):
     """A plugin failed to load, registered something malformed, or claimed a taken name."""
+
+
+class PluginDefinitionError(PluginError, ConfigError, TypeError):
+    """A component declares something malformed (a task's ``action_requirements`` of the wrong
+    length, a capability it uses but does not declare, a factory that cannot be pickled).
+    The message names the class or component, the field and the likely fix. A
+    :class:`ConfigError` (a usage error, exit status 2 from the command line) and, as the
+    ``Task`` constructor always raised, a ``TypeError``."""
+
+
+class PluginPicklingError(PluginDefinitionError, pickle.PicklingError):
+    """A component's factory or params cannot be pickled, so worker processes cannot
+    receive it (a lambda factory, a class defined inside a function)."""
 
 
 class UnknownComponentError(CapframeError, LookupError):

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import difflib
+import types
 import typing
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import attrs
 
-from capframe.errors import ConfigError, PluginError, UnknownComponentError
+from capframe.errors import ConfigError, PluginError, PluginPicklingError, UnknownComponentError
 
 KINDS = ("task", "learner", "evidence", "capability-model")
 
@@ -57,6 +58,20 @@ class ComponentSpec:
     def parse_params(self, mapping: Mapping[str, Any], path: str) -> Any:
         """Validate a config section; raise :class:`ConfigError` listing every problem."""
         return parse_attrs(self.params, mapping, path)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # worker processes receive components by pickle: a lambda factory is refused here,
+        # with the component's name and the fix, not deep in a pool as a bare PicklingError
+        from capframe.diagnostics import pickling_problems
+
+        problems = pickling_problems(self, instances=False)
+        if problems:
+            raise PluginPicklingError(problems)
+        return {f.name: getattr(self, f.name) for f in attrs.fields(type(self))}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
 
     def build(self, params: Any = None, **kwargs) -> Any:
         if params is None:
@@ -128,6 +143,11 @@ def unknown_name_message(kind: str, name: Any, known: list[str], broken=()) -> s
         msg += f" (did you mean {close[0]!r}?)"
     if broken:
         msg += "; plugins that failed to load: " + "; ".join(f"{p}: {c}" for p, c in broken)
+    from capframe.diagnostics import registration_problems
+
+    hints = registration_problems()
+    if hints:
+        msg += "; plugins that register nothing: " + "; ".join(hints)
     return msg
 
 
@@ -140,7 +160,7 @@ def _type_ok(value: Any, tp: Any) -> bool:
     origin = typing.get_origin(tp)
     if tp is Any or tp is None:
         return True
-    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+    if origin is typing.Union or origin is types.UnionType:
         return any(_type_ok(value, a) for a in typing.get_args(tp))
     if tp is type(None):
         return value is None

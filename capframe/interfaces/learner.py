@@ -16,13 +16,8 @@ class Learner(abc.ABC):
     :meth:`update` only learns from one transition. A learner knows nothing about
     capabilities except the action mask it is handed (``enabled``: a sequence of enabled
     action indices, or ``None`` for all).
-
-    ``observation_kind`` says what observations it consumes: ``"index"`` (a task's discrete
-    state index, see :class:`~capframe.interfaces.Task`) or ``"vector"`` (the gymnasium
-    observation).
     """
 
-    observation_kind: str = "index"
     n_actions: int
 
     @abc.abstractmethod

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import abc
 import random
-from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
 from capframe.capabilities import CapabilitySpace
-from capframe.errors import ConfigError
+from capframe.diagnostics import comma_hint
+from capframe.errors import ConfigError, PluginDefinitionError
 
 
 class Task(gym.Env, abc.ABC):
@@ -66,20 +66,11 @@ class Task(gym.Env, abc.ABC):
     has_cues: ClassVar[bool] = False
 
     def __init__(self, capabilities: Any = None):
+        _check_declarations(self)
         self.capability_space = CapabilitySpace(self.capability_names)
-        if len(self.action_requirements) != len(self.action_names):
-            raise TypeError(
-                f"{type(self).__name__}: {len(self.action_names)} action names but "
-                f"{len(self.action_requirements)} action requirements"
-            )
         self.requirement_matrix = self.capability_space.requirement_matrix(
             self.action_requirements
         )
-        if not any(len(r) == 0 for r in self.action_requirements):
-            raise TypeError(
-                f"{type(self).__name__}: every action requires some capability, so the mask "
-                "could disable all of them; declare at least one action that requires none "
-                "(a fallback the robot can always take)")
         self.action_space = gym.spaces.Discrete(len(self.action_names))
         self._rng: random.Random | None = None
         self._fixed: int | None = None
@@ -101,7 +92,10 @@ class Task(gym.Env, abc.ABC):
 
     def person_has(self, name: str) -> bool:
         """Whether the current episode's person has capability ``name``."""
-        return bool(self.combination >> self.capability_names.index(name) & 1)
+        try:
+            return bool(self.combination >> self.capability_names.index(name) & 1)
+        except ValueError:
+            raise PluginDefinitionError(_undeclared(self, name)) from None
 
     # -- seeding ----------------------------------------------------------------------------
     def _seed(self, seed: int | None) -> random.Random:
@@ -183,14 +177,6 @@ class Task(gym.Env, abc.ABC):
     def discretize(self, observation: np.ndarray) -> int:
         """Map an observation to a state index in ``range(n_discrete_states)``."""
 
-    # -- conveniences -----------------------------------------------------------------------
-    @classmethod
-    def describe_actions(cls) -> Sequence[str]:
-        return [
-            f"{n} (needs {'+'.join(r) if r else 'nothing'})"
-            for n, r in zip(cls.action_names, cls.action_requirements)
-        ]
-
 
 def params_with_overrides(params_cls: type, params: Any, overrides: dict, where: str) -> Any:
     """``params`` (or the defaults of ``params_cls``) with the keyword ``overrides`` a
@@ -209,11 +195,61 @@ def params_with_overrides(params_cls: type, params: Any, overrides: dict, where:
     return parse_attrs(params_cls, {**base, **overrides}, where)
 
 
-def check_combination_spec(task: Task, spec: Any) -> int:
-    """Validate a combination spec against a task, with a message listing valid names."""
-    try:
-        return task.capability_space.combination_index(spec)
-    except ConfigError as exc:
-        raise ConfigError(
-            f"{exc}; valid combinations: {list(task.capability_space.combination_names)}"
-        ) from None
+def _where(task: Task, field: str) -> str:
+    cls = type(task)
+    return f"{cls.__module__}.{cls.__qualname__}.{field}"
+
+
+def _declaration_problems(task: Task) -> list[str]:
+    names, actions, reqs = task.capability_names, task.action_names, task.action_requirements
+    problems = []
+    for field, value in (("capability_names", names), ("action_names", actions),
+                         ("action_requirements", reqs)):
+        hint = comma_hint(value)
+        if hint:
+            problems.append(f"{_where(task, field)}: {hint}")
+    if problems:
+        return problems
+    if len(reqs) != len(actions):
+        problems.append(
+            f"{_where(task, 'action_requirements')}: {len(reqs)} entries for the "
+            f"{len(actions)} actions of action_names {tuple(actions)!r}: declare one tuple "
+            "per action, in the order of action_names (() for an action that needs none)")
+    for a, req in enumerate(reqs):
+        hint = comma_hint(req)
+        if hint:
+            problems.append(f"{_where(task, f'action_requirements[{a}]')}: {hint}")
+            continue
+        for n in req:
+            if n not in names:
+                problems.append(
+                    f"{_where(task, f'action_requirements[{a}]')}: {n!r} is not in "
+                    f"capability_names {tuple(names)!r}; declare it there or fix the name"
+                    + _did_you_mean(n, names))
+    if not problems and not any(len(r) == 0 for r in reqs):
+        problems.append(
+            f"{_where(task, 'action_requirements')}: every action requires some capability, "
+            "so the mask could disable all of them; declare at least one action that "
+            "requires none (a fallback the robot can always take)")
+    return problems
+
+
+def _check_declarations(task: Task) -> None:
+    """The class declarations, each problem with the field and the likely fix (a
+    :class:`PluginDefinitionError`, also a ``TypeError``)."""
+    problems = _declaration_problems(task)
+    if problems:
+        raise PluginDefinitionError(problems)
+
+
+def _did_you_mean(name, names) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(str(name), [str(n) for n in names], n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _undeclared(task: Task, name) -> str:
+    return (f"{_where(task, f'person_has({name!r})')}: {name!r} is not a declared "
+            f"capability; capability_names = {tuple(task.capability_names)!r}: add it "
+            f"there or fix the name{_did_you_mean(name, task.capability_names)}")

@@ -88,6 +88,7 @@ START = (0, 5)
 GOAL = (6, 0)
 DOORS = ((2, 5), (4, 0))
 N_DIST = 3  # perceived distance buckets 0, 1, >=2
+OPEN_DOOR = 8  # the action index of open_door (after the eight moves)
 
 _DIRS = ((0, 1), (1, 0), (0, -1), (-1, 0))  # north, east, south, west
 _NAN = float("nan")
@@ -122,9 +123,6 @@ class NavigationParams:
     """Added on reaching the goal."""
     distance_penalty: float = -50.0
     """Added when the distance to the person exceeds 1 unit."""
-    door_action_only_at_doors: bool = False
-    """Declare ``open_door`` valid only next to a closed door (action validity). Off by
-    default: the paper's robot may ask anywhere (away from a door it is a one-step wait)."""
 
 
 class NavigationTask(Task):
@@ -139,7 +137,7 @@ class NavigationTask(Task):
     )
     action_requirements = ((),) * 4 + (("fast",),) * 4 + (("open",),)
     n_discrete_states = WIDTH * HEIGHT * N_DIST * 4
-    OPEN_DOOR = 8
+    OPEN_DOOR = OPEN_DOOR
     has_cues = True
 
     def __init__(self, capabilities=None, params: NavigationParams | None = None,
@@ -186,13 +184,6 @@ class NavigationTask(Task):
             for c in range(WIDTH * HEIGHT)
         ]
         self._door_at = door_at
-        # action validity (optional): open_door only where a closed door is adjacent
-        self.has_action_validity = self.params.door_action_only_at_doors
-        walk, walk_or_open = tuple(range(8)), tuple(range(9))
-        self._valid = [
-            walk_or_open if self._adjacent[si // (N_DIST * 4)] & ~(si % 4) else walk
-            for si in range(self.n_discrete_states)
-        ]
         self._goal = GOAL[1] * WIDTH + GOAL[0]
         self.cell = START[1] * WIDTH + START[0]
         self.door_bits = 0
@@ -267,7 +258,7 @@ class NavigationTask(Task):
         p = self.params
         rng = self._rng
         reward = p.step_reward
-        if action == 8:
+        if action == OPEN_DOOR:
             moved = 0
             closed = self._adjacent[self.cell] & ~self.door_bits
             if closed:
@@ -344,7 +335,7 @@ class NavigationTask(Task):
         for s in range(n):
             bits, d, cell = s % 4, (s // 4) % N_DIST, s // (4 * N_DIST)
             for a in range(9):
-                if a == self.OPEN_DOOR:
+                if a == OPEN_DOOR:
                     cell2, moved = cell, 0
                     closed = self._adjacent[cell] & ~bits
                     doors = ([(1.0 - p.refuse_p, bits | closed), (p.refuse_p, bits)]
@@ -370,9 +361,6 @@ class NavigationTask(Task):
         miss = math.erfc(0.5 / (sigma * math.sqrt(2.0))) if sigma > 0 else 0.0
         return TabularModel(probs, rewards, note=f"perceived distance taken as the true one; "
                                                  f"P(|noise| >= 0.5) = {miss:.2g} per step")
-
-    def valid_actions(self, state_index: int):
-        return self._valid[state_index] if self.has_action_validity else None
 
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:

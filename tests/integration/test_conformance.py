@@ -9,6 +9,7 @@ from capframe.config import load_config
 from capframe.experiment import pretrain
 from capframe.plugins import get_registry
 from capframe.testing import (
+    ConformanceError,
     check_capability_model,
     check_evidence_source,
     check_learner,
@@ -29,12 +30,12 @@ def test_every_task_passes_the_task_kit(name):
 def test_every_learner_passes_the_learner_kit(name):
     if name.startswith("dqn"):
         pytest.importorskip("torch")  # the optional dqn extra
-    assert len(check_learner(REG.get("learner", name))) == 5
+    assert len(check_learner(REG.get("learner", name))) == 6
 
 
 @pytest.mark.parametrize("name", REG.names("capability-model"))
 def test_every_capability_model_passes_its_kit(name):
-    assert len(check_capability_model(REG.get("capability-model", name))) == 1
+    assert len(check_capability_model(REG.get("capability-model", name))) == 2
 
 
 @pytest.fixture(scope="module")
@@ -47,37 +48,47 @@ def bank():
 @pytest.mark.parametrize("name", REG.names("evidence"))
 def test_every_evidence_source_passes_its_kit(name, bank):
     spec = REG.get("evidence", name)
-    assert len(check_evidence_source(spec, REG.get("task", "navigation"), bank)) == 3
+    assert len(check_evidence_source(spec, REG.get("task", "navigation"), bank)) == 5
+
+
+from capframe_plugins.learners.tabular_q import TabularQ  # noqa: E402
+from capframe_plugins.models.joint import JointCapabilityModel  # noqa: E402
+
+
+class Careless(TabularQ):  # module level, like every factory below: the kits pickle them
+    def greedy_action(self, observation, enabled=None):
+        return super().greedy_action(observation, None)
+
+
+def make_careless(params, task):
+    return Careless(task.n_discrete_states, task.action_space.n, params)
 
 
 def test_the_learner_kit_catches_a_learner_that_ignores_enabled():
     import attrs
 
-    from capframe_plugins.learners.tabular_q import TabularQ
-
-    class Careless(TabularQ):
-        def greedy_action(self, observation, enabled=None):
-            return super().greedy_action(observation, None)
-
-    spec = attrs.evolve(REG.get("learner", "tabular-q"),
-                        factory=lambda params, task: Careless(task.n_discrete_states,
-                                                              task.action_space.n, params))
-    with pytest.raises(AssertionError, match="enabled"):
+    spec = attrs.evolve(REG.get("learner", "tabular-q"), factory=make_careless)
+    with pytest.raises(ConformanceError, match="enabled") as exc:
         check_learner(spec)
+    # every check ran (six), and only the one that should fail failed
+    assert len(exc.value.results) == 6
+    assert [r.name for r in exc.value.results if not r.passed] == [
+        "finite action values; greedy choice only among enabled actions"]
+
+
+class Halved(JointCapabilityModel):
+    def update(self, log_likelihood):
+        super().update(np.asarray(log_likelihood) * 0.5)
+
+
+def make_halved(params, space, log_prior=None):
+    return Halved(space, log_prior)
 
 
 def test_the_model_kit_catches_a_model_that_is_not_bayes():
     import attrs
-    import numpy as np
 
-    from capframe_plugins.models.joint import JointCapabilityModel
-
-    class Halved(JointCapabilityModel):
-        def update(self, log_likelihood):
-            super().update(np.asarray(log_likelihood) * 0.5)
-
-    spec = attrs.evolve(REG.get("capability-model", "joint"),
-                        factory=lambda params, space, log_prior=None: Halved(space, log_prior))
+    spec = attrs.evolve(REG.get("capability-model", "joint"), factory=make_halved)
     with pytest.raises(AssertionError, match="Bayes"):
         check_capability_model(spec)
 
@@ -106,18 +117,19 @@ def test_the_task_kit_catches_a_capability_that_changes_nothing():
         check_task(spec)
 
 
+class Unnormalised(TabularQ):
+    def action_probabilities(self, observation, enabled=None, temperature=1.0):
+        return np.full(self.n_actions, 0.9)  # finite and positive, but sums to 1.8
+
+
+def make_unnormalised(params, task):
+    return Unnormalised(task.n_discrete_states, task.action_space.n, params)
+
+
 def test_the_learner_kit_catches_unnormalised_action_probabilities():
     import attrs
 
-    from capframe_plugins.learners.tabular_q import TabularQ
-
-    class Unnormalised(TabularQ):
-        def action_probabilities(self, observation, enabled=None, temperature=1.0):
-            return np.full(self.n_actions, 0.9)  # finite and positive, but sums to 1.8
-
-    spec = attrs.evolve(REG.get("learner", "tabular-q"),
-                        factory=lambda params, task: Unnormalised(task.n_discrete_states,
-                                                                  task.action_space.n, params))
+    spec = attrs.evolve(REG.get("learner", "tabular-q"), factory=make_unnormalised)
     with pytest.raises(AssertionError, match="probabilities"):
         check_learner(spec)
 

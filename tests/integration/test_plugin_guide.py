@@ -82,7 +82,7 @@ def test_guide_evidence_source_passes_the_kit_and_reads_the_cues(guide_module, g
             "pretrain": {"episodes": 200}}
     bank = pretrain(config_from_mapping(base, registry=reg), workers=1)
     assert len(check_evidence_source(reg.get("evidence", "head-turn"),
-                                     reg.get("task", "doorbell"), bank)) == 3
+                                     reg.get("task", "doorbell"), bank)) == 5
     cfg = config_from_mapping({
         # the all-capable start rings first, so both persons show whether they turn
         **base, "experiment": {"trials": 2, "episodes": 20, "agents": ["rlc"], "workers": 1,

@@ -419,8 +419,19 @@ def test_vision_passes_the_evidence_kit():
                               reg)
     report = check_evidence_source(reg.get("evidence", "vision"), reg.get("task", "navigation"),
                                    pretrain(cfg, workers=1))
-    assert len(report) == 3
+    assert len(report) == 5
     assert "with the task's cues" in report[0]  # scored on what a detector saw
+
+
+class Unseeded(VisionEvidence):  # draws its detector noise from a fresh generator
+    def bind(self, context):
+        import attrs
+
+        super().bind(attrs.evolve(context, rng=np.random.default_rng()))
+
+
+def make_unseeded(params):  # module level: the kit pickles the factory
+    return Unseeded(params)
 
 
 def test_the_evidence_kit_catches_a_cue_source_that_is_not_seeded():
@@ -428,19 +439,17 @@ def test_the_evidence_kit_catches_a_cue_source_that_is_not_seeded():
 
     from capframe.experiment import pretrain
     from capframe.plugins import get_registry
-    from capframe.testing import check_evidence_source
-    from capframe_plugins.evidence.vision import VisionEvidence
-
-    class Unseeded(VisionEvidence):  # draws its detector noise from a fresh generator
-        def bind(self, context):
-            super().bind(_attrs.evolve(context, rng=np.random.default_rng()))
+    from capframe.testing import ConformanceError, check_evidence_source
 
     reg = get_registry()
     cfg = config_from_mapping({"task": {"name": "navigation"}, "pretrain": {"episodes": 20}},
                               reg)
-    spec = _attrs.evolve(reg.get("evidence", "vision"), factory=lambda p: Unseeded(p))
-    with pytest.raises(AssertionError, match="same seeded context gave different values"):
+    spec = _attrs.evolve(reg.get("evidence", "vision"), factory=make_unseeded)
+    with pytest.raises(ConformanceError, match="same seeded context gave different values") \
+            as exc:
         check_evidence_source(spec, reg.get("task", "navigation"), pretrain(cfg, workers=1))
+    failed = [r.name for r in exc.value.results if not r.passed]
+    assert failed == ["deterministic"]
 
 
 def test_frame_by_frame_add_evidence_equals_the_batch():

@@ -110,29 +110,3 @@ def test_evidence_sees_the_valid_and_enabled_actions_at_choice_time():
     assert rec.rows
     for state, row in rec.rows:
         assert row == [True, True, state == 2]
-
-
-def test_navigation_can_declare_open_door_valid_only_next_to_a_closed_door():
-    import attrs
-
-    from capframe.plugins import get_registry
-    from capframe.testing import check_task
-    from capframe_plugins.tasks.navigation import NavigationParams, NavigationTask
-
-    def idx(x, y, doors=0):
-        return ((y * 7 + x) * 3) * 4 + doors
-
-    default = NavigationTask()
-    assert not default.has_action_validity and default.valid_actions(idx(0, 0)) is None
-    task = NavigationTask(params=NavigationParams(door_action_only_at_doors=True))
-    assert task.has_action_validity
-    assert 8 in task.valid_actions(idx(1, 5))            # next to the closed upper door
-    assert 8 not in task.valid_actions(idx(1, 5, doors=1))  # that door is open
-    assert 8 in task.valid_actions(idx(3, 0))            # next to the closed lower door
-    assert 8 not in task.valid_actions(idx(0, 0))        # no door around
-    assert task.valid_actions(idx(0, 0)) is task.valid_actions(idx(0, 1))  # one tuple object
-    spec = attrs.evolve(
-        get_registry().get("task", "navigation"),
-        factory=lambda params, capabilities=None: NavigationTask(
-            capabilities, NavigationParams(door_action_only_at_doors=True)))
-    assert len(check_task(spec)) == 9  # the kit (with its cue checks) passes with validity on

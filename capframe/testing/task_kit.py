@@ -1,0 +1,192 @@
+"""The task kit: :func:`check_task`."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+
+from capframe.interfaces import Task
+from capframe.testing.report import Kit, check_pickles, no_global_random, require
+
+
+def _in_range(env, s, after: str) -> None:
+    n = env.n_discrete_states
+    require(isinstance(s, (int, np.integer)) and 0 <= s < n,
+            f"state index {s!r} after {after} is outside range(0, {n}), the range "
+            f"n_discrete_states = {n} declares: n_discrete_states must count every index "
+            "reset_index or step_index can return, terminal states included"
+            + (f" (at least {s + 1} here)" if isinstance(s, (int, np.integer)) and s >= n
+               else ""))
+
+
+def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
+    """Check a registered task: gymnasium's env checker, equal spaces for every combination,
+    seeded determinism without the global random generators, a picklable factory, params
+    and task (a pickle round trip keeps behaviour), the fast path agreeing with ``step``
+    and staying in ``range(n_discrete_states)``, that each declared capability changes the
+    dynamics or the rewards, and a long random run that stays finite. Every check runs;
+    returns the names of the checks, or raises :class:`ConformanceError` with all of them,
+    passed and failed."""
+    from gymnasium.utils.env_checker import check_env
+
+    kit = Kit(spec)
+    built: dict = {}
+
+    def build():
+        built["probe"] = spec.factory(spec.params())
+        built["envs"] = [spec.factory(spec.params(), capabilities=c)
+                         for c in range(built["probe"].capability_space.n_combinations)]
+
+    kit.prerequisite("the factory builds the task for every combination", build)
+    probe, envs = built["probe"], built["envs"]
+    space = probe.capability_space
+
+    def env_checker():
+        for e in envs:
+            check_env(e, skip_render_check=True)
+
+    kit.check("gymnasium check_env for every combination", env_checker)
+
+    def spaces():
+        for e in envs[1:]:
+            require(e.observation_space == envs[0].observation_space,
+                    "observation spaces differ")
+            require(e.action_space == envs[0].action_space, "action spaces differ")
+
+    kit.check("the same spaces for every combination", spaces)
+    kit.check("one name and one requirement set per action",
+              lambda: require(len(probe.action_names) == probe.action_space.n,
+                              "one name per action"))
+
+    def rollout(env, seed):
+        rng = np.random.default_rng(seed)
+        obs, _ = env.reset(seed=seed)
+        out = [np.asarray(obs).tolist()]
+        for _ in range(200):
+            obs, r, te, tr, _ = env.step(int(rng.integers(env.action_space.n)))
+            out.append((np.asarray(obs).tolist(), r, te, tr))
+            if te or tr:
+                obs, _ = env.reset()
+                out.append(np.asarray(obs).tolist())
+        return out
+
+    def determinism():
+        with no_global_random(f"task {spec.name!r}",
+                              "the task's own generator, self._rng (see Task._begin_episode)"):
+            for c, e in enumerate(envs):
+                f = spec.factory(spec.params(), capabilities=c)
+                require(rollout(e, seed) == rollout(f, seed),
+                        f"combination {c}: same seed, other rollout")
+
+    kit.check("the same seed gives the same rollout", determinism)
+    env = envs[-1]
+
+    def round_trip():
+        check_pickles(spec)
+        env.reset(seed=seed)
+        clone = pickle.loads(pickle.dumps(env))  # our own bytes, just made: no foreign file
+        rng = np.random.default_rng(seed)
+        for _ in range(100):
+            a = int(rng.integers(env.action_space.n))
+            x, y = env.step(a), clone.step(a)
+            require(np.array_equal(x[0], y[0]) and x[1:4] == y[1:4], "pickled copy diverges")
+            if x[2] or x[3]:
+                env.reset(), clone.reset()
+
+    kit.check("factory, params and task pickle; a round trip keeps behaviour", round_trip)
+    a_rng = np.random.default_rng(seed)
+
+    def fast_path():
+        obs, info = env.reset(seed=seed)
+        require(env.discretize(obs) == info["state_index"],
+                "discretize(reset obs) != state index")
+        _in_range(env, info["state_index"], "reset")
+        for _ in range(200):
+            a = int(a_rng.integers(env.action_space.n))
+            obs, r, te, tr, info = env.step(a)
+            require(env.discretize(obs) == info["state_index"],
+                    "discretize(obs) != state index")
+            _in_range(env, info["state_index"], f"step({a})")
+            if te or tr:
+                obs, info = env.reset()
+                require(env.discretize(obs) == info["state_index"],
+                        "discretize(reset obs) differs")
+
+    kit.check("discretize(observation) agrees with the fast path", fast_path)
+    kit.check("each declared capability changes the dynamics or the rewards",
+              lambda: _each_capability_matters(spec, space, seed))
+    if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
+        kit.check("cues: declared, finite or NaN, and asking for them changes no rollout",
+                  lambda: _check_cues(spec, space, seed))
+
+    def long_run():
+        total = 0.0
+        env.reset_index(seed=seed)
+        for _ in range(n_steps):
+            a = int(a_rng.integers(env.action_space.n))
+            s, r, te, tr = env.step_index(a)
+            require(np.isfinite(r), "non-finite reward")
+            _in_range(env, s, f"step_index({a})")
+            total += r
+            if te or tr:
+                env.reset_index()
+        require(np.isfinite(total), "the total reward of the random run is not finite")
+
+    kit.check(f"{n_steps} random steps stay finite", long_run)
+    return kit.finish()
+
+
+def _each_capability_matters(spec, space, seed: int) -> None:
+    """Each declared capability must change the dynamics or the rewards (else it cannot be
+    estimated): flip one capability, replay the same actions on the same seeds."""
+    full = space.n_combinations - 1
+    for j, cap in enumerate(space.names):
+        with_cap = spec.factory(spec.params(), capabilities=full)
+        without = spec.factory(spec.params(), capabilities=full & ~(1 << j))
+        require(_differs(with_cap, without, seed),
+                f"capability {cap!r} changes neither the dynamics nor the rewards in "
+                "20 seeded random rollouts: it cannot be estimated")
+
+
+def _differs(with_cap, without, seed: int) -> bool:
+    for trial in range(20):
+        act_rng = np.random.default_rng(seed + trial)
+        if with_cap.reset_index(seed=seed + trial) != without.reset_index(seed=seed + trial):
+            return True
+        for _ in range(100):
+            act = int(act_rng.integers(with_cap.action_space.n))
+            x, y = with_cap.step_index(act), without.step_index(act)
+            if x != y:
+                return True
+            if x[2] or x[3]:
+                break
+    return False
+
+
+def _check_cues(spec, space, seed: int) -> None:
+    """A task with cues: ``has_cues`` set, numeric cues (NaN for unseen), and the same seeded
+    rollout whether or not ``cues()`` is called after every step (a cue must not draw from
+    the task's generator)."""
+    probe = spec.factory(spec.params())
+    require(getattr(probe, "has_cues", False),
+            f"{type(probe).__name__} overrides cues() but has_cues is False; set "
+            "has_cues = True so cue-reading evidence sources accept the task")
+    for c in range(space.n_combinations):
+        watched = spec.factory(spec.params(), capabilities=c)
+        plain = spec.factory(spec.params(), capabilities=c)
+        rng = np.random.default_rng(seed + c)
+        x, y = watched.reset_index(seed=seed), plain.reset_index(seed=seed)
+        for _ in range(300):
+            cue = watched.cues()
+            if cue is not None:
+                arr = np.asarray(cue, dtype=np.float64)
+                require(not np.isinf(arr).any(),
+                        f"combination {c}: cue {cue!r} has inf; use NaN for not seen")
+            require(x == y, f"combination {c}: asking for cues changed the rollout "
+                            "(does cues() draw from the task's random generator?)")
+            a = int(rng.integers(watched.action_space.n))
+            x, y = watched.step_index(a), plain.step_index(a)
+            if x[2] or x[3]:
+                x, y = watched.reset_index(), plain.reset_index()
+        require(x == y, f"combination {c}: asking for cues changed the rollout")
