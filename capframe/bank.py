@@ -3,6 +3,7 @@ over uniformly random combinations (paper §V-B, §V-C)."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from capframe.capabilities import CapabilitySpace
-from capframe.checkpoint import load_arrays, save_arrays
+from capframe.checkpoint import ArraySpec, load_arrays, prefixed, save_arrays
 from capframe.errors import CheckpointError
 from capframe.interfaces import Learner
 from capframe.outcomes import FORMAT as OUTCOME_FORMAT
@@ -98,12 +99,20 @@ class PolicyBank:
     def load(cls, path: str | Path, space: CapabilitySpace, action_names: Sequence[str],
              make_learner: Callable[[], Learner], expected_meta: dict[str, Any] | None = None
              ) -> "PolicyBank":
-        """Load a bank, refusing one made for another task, capability set or learner."""
+        """Load a bank, refusing one made for another task, capability set or learner, or
+        whose arrays are not what the learner reads (its ``state_schema()``, when it
+        declares one, for every policy; the outcome counts' schema)."""
         learner = make_learner()
         expected = {"capabilities": list(space.names), "actions": list(action_names),
                     "learner": type(learner).__name__}
         expected.update(expected_meta or {})
-        arrays, meta = load_arrays(path, expected_meta=expected)
+        schema = outcome_schema()
+        own = learner_schema(learner)
+        if own:
+            for i in range(space.n_combinations):
+                schema.update(prefixed(own, f"combination{i}."))
+            schema.update(prefixed(own, "random."))
+        arrays, meta = load_arrays(path, expected_meta=expected, schema=schema)
         outcomes = read_outcomes(arrays, meta, path)
 
         def part(prefix: str) -> dict[str, np.ndarray]:
@@ -120,6 +129,21 @@ class PolicyBank:
         rp = make_learner()
         rp.load_state_dict(part("random."))
         return cls(space, action_names, policies, rp, meta, outcomes)
+
+
+def learner_schema(learner: Learner) -> dict[str, ArraySpec]:
+    """The arrays ``learner.load_state_dict`` accepts, as it declares them
+    (``state_schema()``, e.g. :class:`~capframe_plugins.learners.tabular_q.TabularQ`'s);
+    empty for a learner that declares none."""
+    declare = getattr(learner, "state_schema", None)
+    return dict(declare()) if callable(declare) else {}
+
+
+def outcome_schema(prefix: str = "outcomes.") -> dict[str, ArraySpec]:
+    """The outcome counts' arrays in a bank file (optional: a bank saved before capframe
+    recorded them has none; :func:`read_outcomes` checks they come together)."""
+    return {k: dataclasses.replace(v, required=False)
+            for k, v in OutcomeCounts.schema(prefix).items()}
 
 
 def add_outcomes(arrays: dict, meta: dict, outcomes: OutcomeCounts | None) -> None:

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from capframe.checkpoint import ArraySpec
 from capframe.errors import CheckpointError
 
 FORMAT = 1
@@ -68,6 +69,16 @@ class OutcomeCounts:
         return {f"{prefix}keys": keys, f"{prefix}rewards": rewards, f"{prefix}counts": counts,
                 f"{prefix}n_combinations": np.array([self.n_combinations], dtype=np.int64)}
 
+    @staticmethod
+    def schema(prefix: str = "outcomes.") -> dict[str, ArraySpec]:
+        """What :meth:`from_arrays` reads (for :func:`~capframe.checkpoint.load_arrays`):
+        integer keys ``(n, 5)``, non-negative; finite float rewards; integer counts of at
+        least 1; one integer ``n_combinations`` of at least 1."""
+        return {f"{prefix}keys": ArraySpec(kind="i", shape=(None, 5), minimum=0),
+                f"{prefix}rewards": ArraySpec(kind="f", ndim=1, finite=True),
+                f"{prefix}counts": ArraySpec(kind="i", ndim=1, minimum=1),
+                f"{prefix}n_combinations": ArraySpec(kind="i", shape=(1,), minimum=1)}
+
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "outcomes.",
                     where: str = "bank") -> "OutcomeCounts":
@@ -79,12 +90,12 @@ class OutcomeCounts:
             raise CheckpointError(f"{where}: outcome counts lack array(s) "
                                   f"{[prefix + n for n in missing]}")
         keys, rewards, counts, ncomb = (np.asarray(arrays[prefix + n]) for n in names)
-        for name, arr, kind in (("keys", keys, "i"), ("rewards", rewards, "f"),
-                                ("counts", counts, "i"), ("n_combinations", ncomb, "i")):
-            if arr.dtype.kind != kind:
+        schema = cls.schema(prefix)
+        for name, arr in zip(names, (keys, rewards, counts, ncomb)):
+            kind = schema[prefix + name].kind
+            if arr.dtype.kind not in kind:
                 raise CheckpointError(f"{where}: outcome {name} have dtype {arr.dtype}, "
-                                      f"expected {'an integer' if kind == 'i' else 'a float'} "
-                                      "type")
+                                      f"expected {schema[prefix + name].describe_kind()}")
         if keys.ndim != 2 or keys.shape[1] != 5 or rewards.shape != (len(keys),) or \
                 counts.shape != (len(keys),) or ncomb.shape != (1,):
             raise CheckpointError(f"{where}: outcome arrays have shapes keys {keys.shape}, "

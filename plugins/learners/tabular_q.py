@@ -20,7 +20,7 @@ import attrs
 import numpy as np
 
 import capframe
-from capframe.errors import CheckpointError
+from capframe.checkpoint import ArraySpec, check_arrays
 from capframe.interfaces import Learner
 from capframe.registry import ComponentSpec
 from capframe.validators import unit_interval
@@ -92,25 +92,20 @@ class TabularQ(Learner):
     def state_dict(self) -> dict[str, np.ndarray]:
         return {"q": self.table, "visits": np.array(self.visits, dtype=np.int64)}
 
+    def state_schema(self) -> dict[str, ArraySpec]:
+        """What :meth:`load_state_dict` accepts (a bank passes it to
+        :func:`~capframe.checkpoint.load_arrays`): ``q`` a finite float table of this
+        learner's shape, ``visits`` (optional) non-negative integers, one per state."""
+        return {"q": ArraySpec(kind="f", shape=(self.n_states, self.n_actions), finite=True),
+                "visits": ArraySpec(kind="iu", shape=(self.n_states,), minimum=0,
+                                    required=False)}
+
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        if "q" not in state:
-            raise CheckpointError(f"tabular-q state needs array 'q', got {sorted(state)}")
-        q = np.asarray(state["q"], dtype=np.float64)
-        want = (self.n_states, self.n_actions)
-        if q.shape != want:
-            raise CheckpointError(f"Q-table shape: saved {q.shape}, expected {want}")
-        if not np.all(np.isfinite(q)):
-            raise CheckpointError("Q-table contains non-finite values")
+        check_arrays(state, self.state_schema(), where="tabular-q state")
         visits = state.get("visits")
-        if visits is not None:
-            visits = np.asarray(visits)
-            if visits.shape != (self.n_states,):
-                raise CheckpointError(f"visit counts shape: saved {visits.shape}, "
-                                      f"expected ({self.n_states},)")
-            self.visits = [int(v) for v in visits]
-        else:
-            self.visits = [0] * self.n_states
-        self.q = q.tolist()
+        self.visits = [0] * self.n_states if visits is None else \
+            [int(v) for v in np.asarray(visits).tolist()]
+        self.q = np.asarray(state["q"], dtype=np.float64).tolist()
 
     def copy(self) -> "TabularQ":
         new = TabularQ(self.n_states, self.n_actions, self.params)
