@@ -17,6 +17,12 @@ def _fail(exc: Exception) -> None:
     sys.exit(EXIT_USAGE if isinstance(exc, (ConfigError, UnknownComponentError)) else 1)
 
 
+def _interrupted(exc, what: str) -> None:
+    """One line and exit 128 + signal number (SIGTERM 143, SIGINT 130)."""
+    click.echo(f"error: interrupted by {exc}: {what}", err=True)
+    sys.exit(exc.exit_code)
+
+
 @click.group()
 @click.version_option(package_name="capframe")
 def main() -> None:
@@ -72,7 +78,8 @@ def _load(config: str, overrides: tuple[str, ...]):
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Bank file to write (default: CONFIG-STEM.bank.npz in the current folder).")
-@click.option("--workers", type=int, default=None, help="Worker processes.")
+@click.option("--workers", type=click.IntRange(min=0), default=None,
+              help="Worker processes (0: one per CPU).")
 @click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
 def pretrain(config: str, out: str | None, workers: int | None, overrides) -> None:
     """Pre-train the policy bank of CONFIG and save it (.npz + JSON manifest)."""
@@ -80,14 +87,21 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
 
     from capframe.experiment import pretrain as do_pretrain
 
+    from capframe.rundir import check_writable
+    from capframe.workers import Interrupted, stop_on_signals
+
     try:
         cfg = _load(config, overrides)
-        t0 = time.perf_counter()
-        bank = do_pretrain(cfg, workers)
         path = Path(out or Path(config).with_suffix(".bank.npz").name)
-        bank.save(path)
+        check_writable(path)  # before, not after, the pre-training
+        t0 = time.perf_counter()
+        with stop_on_signals():
+            bank = do_pretrain(cfg, workers)
+            bank.save(path)
     except CapframeError as exc:
         _fail(exc)
+    except Interrupted as exc:
+        _interrupted(exc, "pre-training stopped, no bank saved")
     click.echo(f"saved {path} and {path.name}.json ({time.perf_counter() - t0:.1f} s)")
 
 
@@ -95,22 +109,32 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--out", "out", type=click.Path(file_okay=False), required=True,
               help="Output folder.")
-@click.option("--workers", type=int, default=None, help="Worker processes (default: config).")
+@click.option("--workers", type=click.IntRange(min=0), default=None,
+              help="Worker processes (default: the config's; 0: one per CPU).")
 @click.option("--resume", is_flag=True, help="Finish an interrupted run in --out.")
 @click.option("--bank", type=click.Path(dir_okay=False), default=None,
               help="Use this pre-trained bank instead of pre-training.")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG plots.")
+@click.option("--force", is_flag=True,
+              help="Write into an --out that holds files capframe did not write.")
+@click.option("--allow-large", is_flag=True,
+              help="Run even when the estimated memory exceeds half of this machine's.")
 @click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
-def run(config, out, workers, resume, bank, no_plots, overrides) -> None:
+def run(config, out, workers, resume, bank, no_plots, force, allow_large, overrides) -> None:
     """Run the experiment of CONFIG: trials x combinations x agents."""
     from capframe.experiment import run_experiment
+    from capframe.workers import Interrupted
 
     try:
         cfg = _load(config, overrides)
         summary = run_experiment(cfg, out, workers=workers, resume=resume, bank_path=bank,
-                                 plots=not no_plots, log=lambda m: click.echo(m, err=True))
+                                 plots=not no_plots, force=force, allow_large=allow_large,
+                                 log=lambda m: click.echo(m, err=True))
     except CapframeError as exc:
         _fail(exc)
+    except Interrupted as exc:
+        _interrupted(exc, f"the finished trials are kept in {Path(out) / 'parts'}; run the "
+                          "same command with --resume to finish")
     click.echo(format_summary(summary))
 
 
@@ -143,13 +167,24 @@ def plot(out) -> None:
     from capframe.experiment import make_task
     from capframe.plotting import plot_all
 
+    path = Path(out) / "manifest.json"
     try:
-        manifest = json.loads((Path(out) / "manifest.json").read_text())
-        cfg = config_from_mapping(manifest["config"])
+        try:
+            manifest = json.loads(path.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{path}: not a readable manifest of a finished run ({exc})"
+                              ) from None
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("config"), dict):
+            raise ConfigError(f"{path}: has no \"config\" table; is {out} a finished "
+                              "capframe run?")
+        cfg = config_from_mapping(manifest["config"], source=str(path))
         for p in plot_all(Path(out), cfg, make_task(cfg).capability_space):
             click.echo(str(p))
-    except (OSError, KeyError, ValueError, CapframeError) as exc:
+    except CapframeError as exc:
         _fail(exc)
+    except (OSError, KeyError, ValueError, IndexError) as exc:
+        _fail(ConfigError(f"{out}: cannot plot its CSVs ({type(exc).__name__}: {exc}); are "
+                          "they a finished capframe run's?"))
 
 
 @main.command()

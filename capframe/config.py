@@ -345,6 +345,31 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
                             raw=dict(data))
 
 
+def effective_config(cfg: ExperimentConfig) -> dict[str, Any]:
+    """Everything that decides a run's results, defaults filled in: what ``--resume``
+    compares (a key set to its default is the same config) and the manifest records.
+    ``experiment.workers`` is left out: results do not depend on it."""
+    experiment = attrs.asdict(cfg.experiment)
+    experiment.pop("workers")
+
+    def component(c: Component) -> dict[str, Any]:
+        return {"name": c.name, **attrs.asdict(c.params)}
+
+    return {
+        "seed": cfg.seed,
+        "experiment": experiment, "agent": attrs.asdict(cfg.agent),
+        "pretrain": attrs.asdict(cfg.pretrain),
+        "task": component(cfg.task), "learner": component(cfg.learner),
+        "capability_model": component(cfg.capability_model),
+        "evidence": [{**component(c), "fusion": {"enabled": c.enabled, "weight": c.weight}}
+                     for c in cfg.evidence],
+        "person": {
+            "task": None if cfg.person.task_params is None
+            else attrs.asdict(cfg.person.task_params),
+            "changes": [attrs.asdict(c) for c in cfg.person.changes]},
+    }
+
+
 def _evidence_problems(evidence, task: Component, learner) -> list[str]:
     """What a source needs of the task, checked before anything runs: a source with
     ``config_problems(task)`` lists what the task lacks (e.g. a transition model)."""
@@ -362,13 +387,25 @@ def _evidence_problems(evidence, task: Component, learner) -> list[str]:
     return problems
 
 
+MAX_CONFIG_BYTES = 1 << 20
+"""Largest config file read: a config is a few KB; a bigger file is the wrong file."""
+
+
 def load_config(path: str | Path, registry: Registry | None = None,
                 overrides: Mapping[str, Any] | None = None) -> ExperimentConfig:
     path = Path(path)
     try:
-        text = path.read_text()
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"the file is {size:,} bytes; a config is a few KB of TOML, at "
+                              f"most {MAX_CONFIG_BYTES:,} bytes (is this the right file?)",
+                              source=str(path))
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read config: {exc}", source=str(path)) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not a text file: byte {exc.start} is not UTF-8; a config is a "
+                          "TOML text file", source=str(path)) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -392,7 +429,7 @@ def _apply_override(data: dict, dotted: str, value: Any) -> str | None:
     for p in parents:
         walked.append(p)
         if isinstance(node, list):
-            if p.isdigit() and int(p) < len(node):
+            if p.isascii() and p.isdigit() and int(p) < len(node):
                 node = node[int(p)]
                 continue
             return (f"--set {dotted}: {'.'.join(walked[:-1])} is an array of {len(node)} "
@@ -413,5 +450,16 @@ def _apply_override(data: dict, dotted: str, value: Any) -> str | None:
         return f"--set {dotted}: {'.'.join(parents)} is an array; index it"
     if not isinstance(node, dict):
         return f"--set {dotted}: {'.'.join(parents)} is not a table"
-    node[last] = value
+    if isinstance(value, dict) and isinstance(node.get(last), dict):
+        _merge(node[last], value)  # agent={threshold=0.3} sets threshold, keeps the rest
+    else:
+        node[last] = value
     return None
+
+
+def _merge(table: dict, update: dict) -> None:
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(table.get(key), dict):
+            _merge(table[key], value)
+        else:
+            table[key] = value

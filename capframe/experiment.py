@@ -8,15 +8,13 @@ skips the jobs already there, so an interrupted run loses no finished trial.
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import hashlib
-import io
 import json
 import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -25,16 +23,14 @@ import attrs
 from capframe import seeding
 from capframe.agent import AGENTS, pretrain_policy, run_online
 from capframe.bank import PolicyBank
-from capframe.checkpoint import atomic_write_bytes, sha256_file
-from capframe.config import ExperimentConfig
-from capframe.errors import CheckpointError, ConfigError
+from capframe.checkpoint import sha256_file
+from capframe.config import ExperimentConfig, effective_config
+from capframe.errors import ConfigError
 from capframe.outcomes import OutcomeCounts, RecordingTask
+from capframe.rundir import (CONTRIBUTIONS_HEADER, ESTIMATES_HEADER, RETURNS_HEADER,
+                             PartExpectation, RunDir, csv_bytes, read_part, write_part)
 from capframe.session import Session
-
-RETURNS_HEADER = ("agent", "trial", "combination", "episode", "return")
-ESTIMATES_HEADER = ("agent", "trial", "combination", "step", "capability", "probability")
-CONTRIBUTIONS_HEADER = ("agent", "trial", "combination", "step", "source", "capability",
-                        "before", "alone", "after")
+from capframe.workers import map_jobs, stop_on_signals
 
 
 # ------------------------------------------------------------------------------------------
@@ -174,9 +170,8 @@ def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(cfg, bank_path):
-    _WORKER["cfg"] = cfg
-    _WORKER["bank"] = load_bank(cfg, bank_path)
+def _init_worker(cfg, bank_path, ident):
+    _WORKER.update(cfg=cfg, bank=load_bank(cfg, bank_path), ident=ident)
 
 
 def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int,
@@ -201,20 +196,22 @@ def run_job(cfg: ExperimentConfig, bank: PolicyBank, trial: int, combo: int,
                 cfg, task, bank,
                 rng=seeding.numpy_rng(cfg.seed, seeding.EVIDENCE, trial, combo, agent_idx),
                 record_contributions=contributions is not None, initial_policy=learner.copy())
-            sources = session.sources
         res = run_online(task, learner, session, bank, cfg.agent, cfg.experiment.episodes, rng,
                          guided=agent == "rlc-kexp", record_every=cfg.experiment.record_every,
                          changes=schedule)
         results[agent] = (res.returns, res.estimates)
         if contributions is not None and session is not None:
-            # the updates estimates.csv records: every record_every-th (1-based)
-            per_update, every = max(1, len(sources)), cfg.experiment.record_every
-            contributions[agent] = [
-                (c["step"], c["source"], name, float(c["before"][j]), float(c["alone"][j]),
-                 float(c["after"][j]))
-                for i, c in enumerate(session.contributions)
-                if (i // per_update + 1) % every == 0 for j, name in enumerate(space.names)]
+            contributions[agent] = _contribution_rows(session, space, cfg.experiment.record_every)
     return results
+
+
+def _contribution_rows(session: Session, space, every: int) -> list[tuple]:
+    """The updates estimates.csv records (every ``every``-th, 1-based), per capability."""
+    per_update = max(1, len(session.sources))
+    return [(c["step"], c["source"], name, float(c["before"][j]), float(c["alone"][j]),
+             float(c["after"][j]))
+            for i, c in enumerate(session.contributions)
+            if (i // per_update + 1) % every == 0 for j, name in enumerate(space.names)]
 
 
 def _job_rows(results, trial: int, cname: str, names) -> tuple[list[tuple], list[tuple]]:
@@ -226,18 +223,18 @@ def _job_rows(results, trial: int, cname: str, names) -> tuple[list[tuple], list
     return ret, est
 
 
-def _read_part(part: Path, names) -> dict:
-    """A finished part back into :func:`run_job`'s shape (for ``--resume``)."""
+def _results_of(tables: dict, names) -> tuple[dict, list | None]:
+    """A verified part's rows back into :func:`run_job`'s shape (for ``--resume``)."""
     results: dict = {}
-    for agent, _trial, _combo, _ep, g in _read_csv(part.with_suffix(".returns.csv")):
+    for agent, _trial, _combo, _ep, g in tables["returns"]:
         results.setdefault(agent, ([], []))[0].append(float(g))
     index = {n: j for j, n in enumerate(names)}
     cells: dict = {}
-    for agent, _trial, _combo, step, cap, p in _read_csv(part.with_suffix(".estimates.csv")):
+    for agent, _trial, _combo, step, cap, p in tables["estimates"]:
         cells.setdefault((agent, int(step)), [0.0] * len(names))[index[cap]] = float(p)
     for (agent, step), marg in cells.items():
         results.setdefault(agent, ([], []))[1].append((step, tuple(marg)))
-    return results
+    return results, tables.get("contributions")
 
 
 def _trial_job(args):
@@ -246,205 +243,256 @@ def _trial_job(args):
     contributions = {} if cfg.experiment.record_contributions else None
     results = run_job(cfg, bank, trial, combo, contributions)
     cname = bank.space.combination_name(combo)
-    rows = _job_rows(results, trial, cname, bank.space.names)
+    ret, est = _job_rows(results, trial, cname, bank.space.names)
+    tables = {"returns": ret, "estimates": est}
     contribution_rows = None
     if contributions is not None:
         contribution_rows = [(agent, trial, cname, *r) for agent, rs in contributions.items()
                              for r in rs]
-    _write_part(part, rows, contribution_rows)
+        tables["contributions"] = contribution_rows
+    write_part(part, {**_WORKER["ident"], "trial": trial, "combination": combo}, tables)
     return trial, combo, results, contribution_rows
 
 
-def _csv_bytes(header, rows) -> bytes:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for r in rows:
-        w.writerow([repr(x) if isinstance(x, float) else x for x in r])
-    return buf.getvalue().encode()
-
-
-def _write_part(part: Path, rows, contribution_rows=None) -> None:
-    ret, est = rows
-    # estimates first, returns last: the returns file marks the part complete
-    if contribution_rows is not None:
-        atomic_write_bytes(part.with_suffix(".contributions.csv"),
-                           _csv_bytes(CONTRIBUTIONS_HEADER, contribution_rows))
-    atomic_write_bytes(part.with_suffix(".estimates.csv"), _csv_bytes(ESTIMATES_HEADER, est))
-    atomic_write_bytes(part.with_suffix(".returns.csv"), _csv_bytes(RETURNS_HEADER, ret))
-
-
 def _map(fn, jobs, workers):
-    workers = workers or os.cpu_count() or 1
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(j) for j in jobs]
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as ex:
-        return list(ex.map(fn, jobs))
+    return list(map_jobs(fn, jobs, workers or os.cpu_count() or 1))
 
 
 def config_digest(cfg: ExperimentConfig) -> str:
-    return hashlib.sha256(json.dumps(cfg.raw, sort_keys=True, default=str).encode()).hexdigest()
+    """SHA-256 of the effective config (:func:`capframe.config.effective_config`)."""
+    return hashlib.sha256(json.dumps(effective_config(cfg), sort_keys=True,
+                                     default=str).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------------------------------
+# one experiment, in steps
+# ------------------------------------------------------------------------------------------
+
+
+@attrs.frozen
+class RunSize:
+    """What a run will make, known before it starts."""
+
+    jobs: int
+    agent_episodes: int
+
+    @property
+    def memory_bytes(self) -> int:
+        return self.agent_episodes * MEMORY_BYTES_PER_AGENT_EPISODE
+
+    @property
+    def disk_bytes(self) -> int:
+        return self.agent_episodes * DISK_BYTES_PER_AGENT_EPISODE
+
+    def describe(self) -> str:
+        return (f"{self.jobs} jobs, {self.agent_episodes} agent-episodes: about "
+                f"{_mib(self.memory_bytes)} of memory and {_mib(self.disk_bytes)} on disk")
+
+
+MEMORY_BYTES_PER_AGENT_EPISODE = 2048
+"""Upper estimate of the merged results' memory per agent-episode (returns and estimates,
+as Python rows), from benchmarks/bench_run_size.py."""
+DISK_BYTES_PER_AGENT_EPISODE = 512
+"""Upper estimate of the CSVs per agent-episode, parts and merged files together."""
+MEMORY_SHARE_LIMIT = 0.5
+"""A run whose estimated memory exceeds this share of the machine's is refused unless
+``allow_large``."""
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:,.0f} MiB" if n < 2**40 else f"{n / 2**40:,.0f} TiB"
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def run_size(cfg: ExperimentConfig, n_combinations: int) -> RunSize:
+    jobs = cfg.experiment.trials * n_combinations
+    return RunSize(jobs, jobs * len(cfg.experiment.agents) * cfg.experiment.episodes)
+
+
+def check_size(size: RunSize, allow_large: bool) -> None:
+    """Refuse, before anything runs, a run too big for this machine's memory."""
+    memory = _physical_memory()
+    if allow_large or memory is None or size.memory_bytes <= MEMORY_SHARE_LIMIT * memory:
+        return
+    raise ConfigError(
+        f"this run is too large for this machine: {size.describe()}, and the machine has "
+        f"{_mib(memory)}; lower experiment.trials or experiment.episodes, or pass "
+        "--allow-large to run it anyway")
 
 
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = None,
                    resume: bool = False, bank_path: str | Path | None = None,
-                   plots: bool = True, log=print) -> dict[str, Any]:
-    """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots."""
-    out = Path(out)
+                   plots: bool = True, force: bool = False, allow_large: bool = False,
+                   log=print) -> dict[str, Any]:
+    """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots.
+    The output folder is locked for the whole run; SIGTERM and SIGINT stop the workers and
+    raise :class:`capframe.workers.Interrupted`, leaving only complete parts."""
     t_start = time.perf_counter()
     workers = workers if workers is not None else cfg.experiment.workers
     workers = workers or os.cpu_count() or 1  # 0: one per CPU, everywhere
-    digest = config_digest(cfg)
-    parts = out / "parts"
-    state_file = parts / "config.sha256"
-    bank_state = parts / "bank.sha256"
-    if resume:
-        if not state_file.is_file():
-            raise ConfigError(f"--resume: {out} holds no interrupted run (no {state_file})")
-        if state_file.read_text().strip() != digest:
-            raise ConfigError(f"--resume: {out} was started with a different config or seed; "
-                              "use another --out or drop --resume")
-    elif parts.exists() and any(p.suffix == ".csv" for p in parts.iterdir()):
-        raise ConfigError(f"{out} already holds a run; pass --resume to finish it or choose "
-                          "another --out")
-
+    space = make_task(cfg).capability_space
+    size = run_size(cfg, len(combinations(cfg, space)))
+    check_size(size, allow_large)
     early, episodes = cfg.experiment.early_episodes, cfg.experiment.episodes
     if early >= episodes:
         log(f"note: experiment.early_episodes = {early} is not below "
             f"experiment.episodes = {episodes}: the \"early\" return covers every episode")
-
-    # -- the policy bank ---------------------------------------------------------------
-    t0 = time.perf_counter()
-    bank_file = Path(bank_path or cfg.pretrain.bank or out / "bank.npz")
-    if bank_path or cfg.pretrain.bank or (resume and bank_file.exists()):
-        bank = load_bank(cfg, bank_file)
-        log(f"loaded policy bank {bank_file}")
-    else:
-        bank = pretrain(cfg, workers)
-        bank.save(bank_file)
-        log(f"pre-trained {bank.space.n_combinations + 1} policies in "
-            f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
-        for person in bank.space.combination_names:
-            scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()
-                      if pol != "random"}
-            best = max(scores, key=scores.get)
-            if best != person and scores[best] > scores[person] + 1.0:
-                log(f"warning: with person {person!r} the policy pre-trained for {best!r} "
-                    f"returns {scores[best]} against {scores[person]} for its own; Eq. 4 "
-                    "assumes each policy is best for its combination (pre-train longer?)")
-    bank_digest = sha256_file(bank_file)
-    if resume and bank_state.is_file() and bank_state.read_text().strip() != bank_digest:
-        raise ConfigError(f"--resume: {out} was started with another policy bank than "
-                          f"{bank_file}; pass the same --bank (or none) as the first run")
-    if any(a != "rl" for a in cfg.experiment.agents):
-        # a source that cannot bind to this task and bank (a model it lacks) fails here,
-        # before any job runs
-        make_session(cfg, make_person(cfg, combinations(cfg, bank.space)[0]), bank)
-    # only now, with config and bank known good, does the folder become a run
-    parts.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(state_file, digest.encode())
-    atomic_write_bytes(bank_state, bank_digest.encode())
-    t_pretrain = time.perf_counter() - t0
-
-    # -- online trials -----------------------------------------------------------------
-    t1 = time.perf_counter()
-    combos = combinations(cfg, bank.space)
-    jobs = []
-    for trial in range(cfg.experiment.trials):
-        for combo in combos:
-            part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
-            if resume and part.with_suffix(".returns.csv").is_file():
-                continue
-            jobs.append((trial, combo, part))
-    n_total = cfg.experiment.trials * len(combos)
-    log(f"running {len(jobs)} of {n_total} jobs ({len(cfg.experiment.agents)} agents each) "
-        f"on {workers} worker(s)")
-    done: dict[tuple[int, int], dict] = {}
-    contributed: dict[tuple[int, int], list] = {}
-    if workers <= 1 or len(jobs) <= 1:
-        _init_worker(cfg, bank_file)
-        for j in jobs:
-            trial, combo, results, crows = _trial_job(j)
-            done[(trial, combo)] = results
-            contributed[(trial, combo)] = crows
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), initializer=_init_worker,
-                                 initargs=(cfg, bank_file)) as ex:
-            step = max(1, len(jobs) // 10)
-            for i, (trial, combo, results, crows) in enumerate(
-                    ex.map(_trial_job, jobs, chunksize=1)):
-                done[(trial, combo)] = results
-                contributed[(trial, combo)] = crows
-                if (i + 1) % step == 0 and i + 1 < len(jobs):
-                    log(f"  {i + 1}/{len(jobs)} jobs done ({time.perf_counter() - t1:.0f} s)")
-    t_online = time.perf_counter() - t1
-
-    # -- merge, in a fixed order: agent, trial, combination, episode -----------------------
-    names = bank.space.names
-    returns: dict = {}
-    estimates: dict = {}
-    for trial in range(cfg.experiment.trials):
-        for combo in combos:
-            results = done.get((trial, combo))
-            if results is None:  # finished before an interruption
-                part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
-                results = _read_part(part, names)
-            cname = bank.space.combination_name(combo)
-            for agent, (ret, est) in results.items():
-                returns.setdefault(agent, {})[(trial, cname)] = ret
-                if est:
-                    estimates.setdefault(agent, {})[(trial, cname)] = est
-    agents = [a for a in AGENTS if a in returns]
-    returns_rows = [(a, t, c, ep, g) for a in agents for (t, c), ret in returns[a].items()
-                    for ep, g in enumerate(ret)]
-    estimate_rows = [(a, t, c, step, n, m) for a in agents for (t, c), est in
-                     estimates.get(a, {}).items() for step, marg in est
-                     for n, m in zip(names, marg)]
-    atomic_write_bytes(out / "returns.csv", _csv_bytes(RETURNS_HEADER, returns_rows))
-    atomic_write_bytes(out / "estimates.csv", _csv_bytes(ESTIMATES_HEADER, estimate_rows))
-    if cfg.experiment.record_contributions:
-        rows = []
-        for trial in range(cfg.experiment.trials):
-            for combo in combos:
-                crows = contributed.get((trial, combo))
-                if crows is None:  # finished before an interruption
-                    part = out / "parts" / f"trial{trial:04d}_c{combo:05d}"
-                    crows = _read_csv(part.with_suffix(".contributions.csv"))
-                rows.extend(crows)
-        order = {a: i for i, a in enumerate(AGENTS)}
-        rows.sort(key=lambda r: order[r[0]])  # stable: agent, then trial and combination
-        atomic_write_bytes(out / "contributions.csv", _csv_bytes(CONTRIBUTIONS_HEADER, rows))
-
-    from capframe.results import summarise
-
-    summary = summarise(out, cfg, bank.space, returns, estimates)
-    if "greedy_returns" in bank.meta:
-        summary["bank_greedy_returns"] = bank.meta["greedy_returns"]
-    t_plots = 0.0
-    if plots:
-        from capframe.plotting import plot_all
-
-        t2 = time.perf_counter()
-        plot_all(out, cfg, bank.space, returns, estimates)
-        t_plots = time.perf_counter() - t2
-    wall = time.perf_counter() - t_start
-    summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
-                              "online": round(t_online, 2), "plots": round(t_plots, 2),
-                              "workers": workers}
-    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
-    atomic_write_bytes(out / "manifest.json", json.dumps(
-        manifest(cfg, bank, workers, digest), indent=2, default=str).encode())
+    digest = config_digest(cfg)
+    with RunDir(out) as rd, stop_on_signals():
+        rd.check_start(resume=resume, force=force, keep=[bank_path] if bank_path else ())
+        rd.check_space(size.disk_bytes)
+        if resume:
+            rd.check_same_run(digest, None)
+        log(f"this run: {size.describe()}")
+        t0 = time.perf_counter()
+        bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log)
+        bank_digest = sha256_file(bank_file)
+        if resume:
+            rd.check_same_run(digest, bank_digest)
+        if any(a != "rl" for a in cfg.experiment.agents):
+            # a source that cannot bind to this task and bank (a model it lacks) fails here,
+            # before any job runs
+            make_session(cfg, make_person(cfg, combinations(cfg, bank.space)[0]), bank)
+        rd.start(digest, bank_digest)  # only now, config and bank good, is the folder a run
+        t_pretrain = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        ident = {"config_sha256": digest, "seed": cfg.seed}
+        kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
+        log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
+            f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
+        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log)
+        done.update(kept)
+        t_online = time.perf_counter() - t1
+        summary = _write_results(cfg, rd, bank, done, plots)
+        wall = time.perf_counter() - t_start
+        summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
+                                  "online": round(t_online, 2),
+                                  "plots": summary.pop("_plots_s"), "workers": workers}
+        rd.assemble({**summary.pop("_files"),
+                     "summary.json": json.dumps(summary, indent=2).encode(),
+                     "manifest.json": json.dumps(manifest(cfg, bank, workers, digest),
+                                                 indent=2, default=str).encode()})
     log(f"done in {wall:.1f} s (pre-training {t_pretrain:.1f} s, online {t_online:.1f} s)")
     return summary
 
 
-def _read_csv(path: Path) -> list[list[str]]:
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as exc:
-        raise CheckpointError(f"cannot read finished trial {path}: {exc}") from None
-    return rows[1:]
+def _policy_bank(cfg: ExperimentConfig, rd: RunDir, bank_path, resume: bool, workers: int,
+                 log) -> tuple[PolicyBank, Path]:
+    """The bank given (``--bank``, ``pretrain.bank``), the one of the run being resumed, or
+    a new one pre-trained and saved into the run folder."""
+    bank_file = Path(bank_path or cfg.pretrain.bank or rd.out / "bank.npz")
+    if bank_path or cfg.pretrain.bank or (resume and bank_file.exists()):
+        bank = load_bank(cfg, bank_file)
+        log(f"loaded policy bank {bank_file}")
+        return bank, bank_file
+    t0 = time.perf_counter()
+    bank = pretrain(cfg, workers)
+    bank.save(bank_file)
+    log(f"pre-trained {bank.space.n_combinations + 1} policies in "
+        f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
+    for person in bank.space.combination_names:
+        scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()
+                  if pol != "random"}
+        best = max(scores, key=scores.get)
+        if best != person and scores[best] > scores[person] + 1.0:
+            log(f"warning: with person {person!r} the policy pre-trained for {best!r} "
+                f"returns {scores[best]} against {scores[person]} for its own; Eq. 4 "
+                "assumes each policy is best for its combination (pre-train longer?)")
+    return bank, bank_file
+
+
+def _plan_jobs(cfg: ExperimentConfig, rd: RunDir, space, ident: dict, resume: bool, log
+               ) -> tuple[dict, list]:
+    """``(kept, jobs)``: the verified results of finished trials (``--resume``) and the
+    jobs still to run; a part that does not verify is run again, saying why."""
+    kinds = ("returns", "estimates") + (("contributions",)
+                                        if cfg.experiment.record_contributions else ())
+    kept, jobs = {}, []
+    for trial in range(cfg.experiment.trials):
+        for combo in combinations(cfg, space):
+            part = rd.part(trial, combo)
+            if resume and any(part.with_suffix(f".{k}.csv").exists() for k in kinds) or \
+                    resume and part.with_suffix(".part.json").exists():
+                expect = PartExpectation(cfg.experiment.agents, cfg.experiment.episodes,
+                                         space.names, space.combination_name(combo), kinds)
+                tables = read_part(part, {**ident, "trial": trial, "combination": combo},
+                                   expect)
+                if tables is not None:
+                    kept[(trial, combo)] = _results_of(tables, space.names)
+                    continue
+                log(f"re-running trial {trial} of {space.combination_name(combo)}: its part "
+                    f"{part.name} is not trusted: {expect.reason}")
+            jobs.append((trial, combo, part))
+    return kept, jobs
+
+
+def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, ident: dict,
+              t1: float, log) -> dict:
+    """Run the jobs; ``(trial, combo) -> (results, contribution rows)``."""
+    done = {}
+    step = max(1, len(jobs) // 10)
+    results = map_jobs(_trial_job, jobs, workers, _init_worker, (cfg, bank_file, ident))
+    with contextlib.closing(results):
+        for i, (trial, combo, res, crows) in enumerate(results):
+            done[(trial, combo)] = (res, crows)
+            if (i + 1) % step == 0 and i + 1 < len(jobs):
+                elapsed = time.perf_counter() - t1
+                left = elapsed / (i + 1) * (len(jobs) - i - 1)
+                log(f"  {i + 1}/{len(jobs)} jobs done ({elapsed:.0f} s, about {left:.0f} s "
+                    "left)")
+    return done
+
+
+def _write_results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict,
+                   plots: bool) -> dict:
+    """Merge every trial in a fixed order (agent, trial, combination, episode) into the
+    final files' bytes (``summary["_files"]``, moved into place by the caller), compute
+    the summary and draw the plots."""
+    from capframe.results import summarise
+
+    names, space = bank.space.names, bank.space
+    returns: dict = {}
+    estimates: dict = {}
+    contribution_rows = []
+    for trial in range(cfg.experiment.trials):
+        for combo in combinations(cfg, space):
+            results, crows = done[(trial, combo)]
+            cname = space.combination_name(combo)
+            for agent, (ret, est) in results.items():
+                returns.setdefault(agent, {})[(trial, cname)] = ret
+                if est:
+                    estimates.setdefault(agent, {})[(trial, cname)] = est
+            contribution_rows.extend(crows or ())
+    agents = [a for a in AGENTS if a in returns]
+    files = {
+        "returns.csv": csv_bytes(RETURNS_HEADER, [
+            (a, t, c, ep, g) for a in agents for (t, c), ret in returns[a].items()
+            for ep, g in enumerate(ret)]),
+        "estimates.csv": csv_bytes(ESTIMATES_HEADER, [
+            (a, t, c, step, n, m) for a in agents for (t, c), est in
+            estimates.get(a, {}).items() for step, marg in est for n, m in zip(names, marg)]),
+    }
+    if cfg.experiment.record_contributions:
+        order = {a: i for i, a in enumerate(AGENTS)}
+        contribution_rows.sort(key=lambda r: order[r[0]])  # stable: agent, trial, combination
+        files["contributions.csv"] = csv_bytes(CONTRIBUTIONS_HEADER, contribution_rows)
+    summary = summarise(rd.out, cfg, space, returns, estimates)
+    if "greedy_returns" in bank.meta:
+        summary["bank_greedy_returns"] = bank.meta["greedy_returns"]
+    t2 = time.perf_counter()
+    if plots:
+        from capframe.plotting import plot_all
+
+        plot_all(rd.out, cfg, space, returns, estimates)
+    summary["_plots_s"] = round(time.perf_counter() - t2, 2) if plots else 0.0
+    summary["_files"] = files
+    return summary
 
 
 def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str) -> dict:
@@ -478,16 +526,5 @@ def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str)
         "plugins": [{"kind": s.kind, "name": s.name, "provider": s.provider}
                     for s in reg.all()],
         "bank": bank.meta,
-        "resolved": {
-            "experiment": attrs.asdict(cfg.experiment), "agent": attrs.asdict(cfg.agent),
-            "pretrain": attrs.asdict(cfg.pretrain),
-            "task": attrs.asdict(cfg.task.params), "learner": attrs.asdict(cfg.learner.params),
-            "evidence": [{"name": c.name, **attrs.asdict(c.params),
-                          "fusion": {"enabled": c.enabled, "weight": c.weight}}
-                         for c in cfg.evidence],
-            "person": {
-                "task": None if cfg.person.task_params is None
-                else attrs.asdict(cfg.person.task_params),
-                "changes": [attrs.asdict(c) for c in cfg.person.changes]},
-        },
+        "resolved": {**effective_config(cfg), "experiment": attrs.asdict(cfg.experiment)},
     }

@@ -1,0 +1,126 @@
+"""Worker processes that never outlive their parent, and a clean stop on SIGTERM/SIGINT.
+
+* :func:`stop_on_signals`: in the main process, SIGTERM and SIGINT raise :class:`Interrupted`
+  (a ``BaseException``, so no ``except Exception`` in a plugin swallows it) wherever the run
+  is; the caller stops its pool and exits with a one-line message.
+* :class:`Pool`: a process pool whose workers ignore SIGINT (a Ctrl-C reaches the parent
+  alone), die with the parent (each watches its parent's pid and exits when it is gone,
+  even after a ``kill -9``), and are terminated when the pool is closed on an error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+PARENT_POLL_S = 0.2
+"""How often a worker checks that its parent is alive."""
+JOIN_TIMEOUT_S = 5.0
+"""How long a stopped pool waits for a terminated worker before killing it."""
+
+
+class Interrupted(BaseException):
+    """The run received SIGTERM or SIGINT."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """Within the block, SIGTERM and SIGINT raise :class:`Interrupted` (main thread only;
+    elsewhere the block runs with the handlers as they were)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        if os.getppid() != parent:
+            os._exit(1)  # the parent is gone: nobody will read what this worker makes
+        threading.Event().wait(PARENT_POLL_S)
+
+
+def _start_worker(parent: int, initializer, initargs) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
+    if initializer is not None:
+        initializer(*initargs)
+
+
+class Pool:
+    """``with Pool(n, init, args) as pool: for r in pool.map(fn, jobs): ...``: results in
+    job order. Leaving the block by an exception (``Interrupted`` included) terminates the
+    workers at once; a job half done leaves nothing (parts are written atomically)."""
+
+    def __init__(self, workers: int, initializer: Callable | None = None,
+                 initargs: tuple = ()):
+        self._ex = ProcessPoolExecutor(max_workers=workers, initializer=_start_worker,
+                                       initargs=(os.getpid(), initializer, initargs))
+
+    def map(self, fn: Callable, jobs: Iterable[Any]) -> Iterator[Any]:
+        # not Executor.map: closing its iterator cancels the pending futures, which races
+        # with the executor marking them broken once terminate() has stopped the workers
+        # (CPython 3.11 then prints an InvalidStateError traceback from its thread)
+        futures = [self._ex.submit(fn, j) for j in jobs]
+        for f in futures:
+            yield f.result()
+
+    def __enter__(self) -> "Pool":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self._ex.shutdown(wait=True)
+        else:
+            self.terminate()
+
+    def terminate(self) -> None:
+        processes = list(getattr(self._ex, "_processes", {}).values())
+        for p in processes:
+            if p.is_alive():
+                p.terminate()
+        for p in processes:
+            p.join(JOIN_TIMEOUT_S)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        # not cancel_futures: the executor marks what is pending broken once its workers
+        # are gone (cancelling too races with that in CPython 3.11, a thread traceback)
+        self._ex.shutdown(wait=True)
+
+
+def map_jobs(fn: Callable, jobs: list, workers: int, initializer: Callable | None = None,
+             initargs: tuple = ()) -> Iterator[Any]:
+    """``fn`` over ``jobs`` in order: in this process when one worker (or one job) is
+    enough, else in a :class:`Pool`."""
+    if workers <= 1 or len(jobs) <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        for j in jobs:
+            yield fn(j)
+        return
+    with Pool(min(workers, len(jobs)), initializer, initargs) as pool:
+        yield from pool.map(fn, jobs)
