@@ -211,7 +211,8 @@ def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str
     its dotted path)."""
     if not isinstance(mapping, Mapping):
         return [f"{path}: expected a table, got {type(mapping).__name__}"]
-    problems = _key_problems(cls, mapping, path)
+    mapping, renamed = _current_names(cls, mapping, path)
+    problems = {**_key_problems(cls, mapping, path), **renamed}
     for f in attrs.fields(cls):
         if f.name not in mapping or f.name in problems or f.validator is None:
             continue
@@ -231,6 +232,23 @@ def attrs_problems(cls: type, mapping: Mapping[str, Any], path: str) -> list[str
     return list(problems.values())
 
 
+def _current_names(cls: type, mapping: Mapping[str, Any], path: str
+                   ) -> tuple[Mapping[str, Any], dict[str, str]]:
+    """``mapping`` with the old names of renamed keys (a params class's ``renamed_keys``,
+    ``{old: new}``) replaced by the new ones, and a problem for each key given twice."""
+    renamed = getattr(cls, "renamed_keys", None) or {}
+    if not any(k in mapping for k in renamed):
+        return mapping, {}
+    out, problems = {}, {}
+    for key, value in mapping.items():
+        new = renamed.get(key, key)
+        if new != key and new in mapping:
+            problems[new] = (f"{path}.{key}: the old name of {path}.{new}; "
+                             f"give only {new!r}")
+        out[new] = value
+    return out, problems
+
+
 def _coerce(tp: Any, value: Any) -> Any:
     return tuple(value) if typing.get_origin(tp) is tuple and isinstance(value, list) else value
 
@@ -241,6 +259,7 @@ def parse_attrs(cls: type, mapping: Mapping[str, Any], path: str) -> Any:
     if problems:
         raise ConfigError(problems)
     hints = typing.get_type_hints(cls)
+    mapping, _ = _current_names(cls, mapping, path)
     kwargs = {k: _coerce(hints.get(k), v) for k, v in mapping.items()}
     try:
         return cls(**kwargs)

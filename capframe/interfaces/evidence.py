@@ -128,17 +128,21 @@ class EvidenceContext:
     """``(n_actions, k)`` bool matrix of each action's required capabilities ``C(a)``."""
     rng: Any = None
     """A private ``numpy.random.Generator`` for sources that simulate noise (a simulated
-    detector); the experiment seeds one per trial, combination and agent. ``None`` outside an
-    experiment: such a source then seeds its own from its parameters."""
+    detector); the experiment seeds one per trial, combination and agent, the evidence kit
+    one from its seed. ``None`` in a session built without one: such a source then seeds
+    its own from its parameters. Never draw from the global ``numpy.random``."""
     initial_policy: Any = None
     """The :class:`~capframe.interfaces.Learner` the online learner started from (a copy,
     never updated), for sources that tell learned choices from inherited ones. ``None``
     when the caller gives none."""
     simulator: Any = None
-    """``simulator(combination) -> Task``: the simulated person of pre-training with that
-    combination (the task's parameters as pre-training used them, not the online person's,
-    which the robot does not know). ``None`` outside an experiment: a source that needs it
-    then uses ``task``'s class and parameters."""
+    """``simulator(combination) -> Task``: a fresh task whose simulated person has that
+    combination, with the task's parameters as pre-training used them (not the online
+    person's, which the robot does not know). How a source reads a hypothetical person
+    (``simulator(c).person_has(name)``, ``.transition_model()``, or a rollout seeded from
+    :attr:`rng`); the online ``task``'s own person is the hidden truth. Set by the
+    experiment and the evidence kit; ``None`` in a session built without one: a source that
+    needs it then uses ``task``'s class and parameters."""
 
 
 class EvidenceSource(abc.ABC):

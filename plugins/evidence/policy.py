@@ -5,13 +5,14 @@ non-exploratory actions the online learner chose.
 values ``Q*(s, . | c)`` by a strictly positive *likelihood model*, so that one off-policy
 action never zeroes a hypothesis:
 
-* ``boltzmann`` (default): ``pi* = (1 - epsilon) softmax(Q*/temperature) + epsilon/|A|``.
-* ``epsilon-greedy``: ``pi* = (1 - epsilon) [a in argmax Q*]/|argmax| + epsilon/|A|``.
+* ``boltzmann`` (default): ``pi* = (1 - mixture) softmax(Q*/temperature) + mixture/|A|``.
+* ``epsilon-greedy``: ``pi* = (1 - mixture) [a in argmax Q*]/|argmax| + mixture/|A|``.
   With ``tolerance`` > 0 every action within ``tolerance`` of the best counts as greedy
   (near-ties carry no evidence: only actions clearly worse under a combination do).
 
 Defaults: ``temperature = 1`` (in reward units: an action worth one step less is e times
-less likely) and ``epsilon = 0.05``.
+less likely) and ``mixture = 0.05`` (its old name ``epsilon`` is still accepted; it is not
+the agent's exploration rate).
 
 Which pairs count (``repeats``): ``every`` (default, Eq. 4), ``once`` (a state's choice
 once until it changes) or ``learned`` (only choices that differ from the initial policy's,
@@ -52,16 +53,20 @@ VARIANTS = ("paper", "renormalised", "masked-combination")
 REPEATS = ("every", "once", "learned")
 
 
-@attrs.frozen
+@attrs.frozen(init=False)
 class PolicyEvidenceParams:
     """Likelihood model of the pre-trained policies."""
+
+    renamed_keys = {"epsilon": "mixture"}
+    """Old config keys, still accepted: ``epsilon`` clashed with the agent's exploration."""
 
     likelihood: str = attrs.field(default="boltzmann", validator=one_of(LIKELIHOODS))
     """``boltzmann`` or ``epsilon-greedy``."""
     temperature: float = attrs.field(default=1.0, validator=positive)
     """Boltzmann temperature, in reward units."""
-    epsilon: float = attrs.field(default=0.05, validator=open_unit_interval)
-    """Weight of the uniform mixture; keeps every action's probability above epsilon/|A|."""
+    mixture: float = attrs.field(default=0.05, validator=open_unit_interval)
+    """Weight of the uniform mixture; keeps every action's probability above mixture/|A|.
+    (Formerly ``epsilon``.)"""
     tolerance: float = attrs.field(default=0.0, validator=non_negative)
     """``epsilon-greedy`` only: actions within this many reward units of the best are all
     greedy."""
@@ -76,8 +81,8 @@ class PolicyEvidenceParams:
     estimator's): only a choice the learner has *learned*
     from this person counts, one that differs from the choice of the policy it started from
     (``context.initial_policy``) among the same enabled actions, and once per change; it is
-    scored as a preference, ``P(a over a0 | s, c) = (1 - epsilon) sigmoid((Q*(s, a | c) -
-    Q*(s, a0 | c)) / temperature) + epsilon / 2``, with ``a0`` the inherited choice, under
+    scored as a preference, ``P(a over a0 | s, c) = (1 - mixture) sigmoid((Q*(s, a | c) -
+    Q*(s, a0 | c)) / temperature) + mixture / 2``, with ``a0`` the inherited choice, under
     the ``variant``'s combination (``masked-combination``: ``c & E``). A choice kept from
     the initial policy says nothing about the person, however often it is made. Needs
     hashable observations (state indices)."""
@@ -87,6 +92,19 @@ class PolicyEvidenceParams:
     does; other banks are refused with a ConfigError); elsewhere the pre-trained
     values are partly initial values, and their Boltzmann policy is confidently arbitrary.
     0 (default, the paper) scores every pair."""
+
+
+    def __init__(self, *args, epsilon: float | None = None, **kwargs):
+        if epsilon is not None:  # the old name of mixture
+            if "mixture" in kwargs:
+                raise TypeError("give mixture or its old name epsilon, not both")
+            kwargs["mixture"] = epsilon
+        self.__attrs_init__(*args, **kwargs)
+
+    @property
+    def epsilon(self) -> float:
+        """The old name of :attr:`mixture`."""
+        return self.mixture
 
 
 def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenceParams
@@ -107,7 +125,7 @@ def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenc
         qm = np.where(enabled, q, -np.inf)
         best = (qm >= qm.max(axis=-1, keepdims=True) - p.tolerance) & enabled
         core = best / best.sum(axis=-1, keepdims=True)
-    probs = (1.0 - p.epsilon) * core + p.epsilon / n
+    probs = (1.0 - p.mixture) * core + p.mixture / n
     with np.errstate(divide="ignore"):
         return np.where(enabled, np.log(probs), -np.inf)
 
@@ -207,7 +225,7 @@ class PolicyEvidence(EvidenceSource):
         r = np.arange(len(rows))
         acts = batch.actions[rows]
         diff = (q[:, r, acts] - q[:, r, np.array(refs)]) / self.params.temperature
-        eps = self.params.epsilon
+        eps = self.params.mixture
         sigmoid = 0.5 * (1.0 + np.tanh(0.5 * diff))  # 1 / (1 + exp(-diff)), no overflow
         ll = np.log((1.0 - eps) * sigmoid + eps / 2.0)  # (C, r)
         if self.params.variant == "masked-combination":

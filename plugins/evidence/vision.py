@@ -28,7 +28,7 @@ capabilities or one per capability):
 
 Either class likelihood is mixed with the other class with weight ``lapse`` (default 0.05):
 ``P(s | c_j = 1) = (1 - lapse) p_present(s) + lapse p_absent(s)``. Like the policy
-evidence's epsilon, this bounds what one frame can do (``|log ratio| <= log((1 -
+evidence's mixture, this bounds what one frame can do (``|log ratio| <= log((1 -
 lapse) / lapse)``), so one confident false detection never rules a combination out; it
 also covers behaviour that hides a capability (navigation's capable person takes a slow
 step with P = 0.05, and refuses a door with P = 0.05, so the default equals those rates).

@@ -58,12 +58,12 @@ objects, two of one colour 7 times in 15 on a full board) and ``C(ask_swap_red_b
 C(ask_swap_orange_blue) = {swap}``: blue is told apart, and a warm-blue exchange that raises
 the grouping as the person sees it (red and orange merged) mostly raises the true one; taking
 an orange for a red even gives the person more pairs to choose from. The pre-trained policies
-agree: the one for a person with only ``swap`` asks almost only for swaps with blue (README
-section). ``tests/plugins/test_manipulation.py`` derives ``C(a)`` by this criterion from the
-person model and compares. With ``{swap, color}`` for all three the mask would take from a
-person with only ``swap`` exactly the requests that help them once ``color`` drops below
-``d``, and ``color`` could not be estimated apart from ``swap`` (every action depending on
-one would depend on both). The robot's own actions need nothing from the person, so the mask
+agree: the one for a person with only ``swap`` asks almost only for swaps with blue
+(docs/results/manipulation.md). ``tests/plugins/test_manipulation.py`` derives ``C(a)`` by
+this criterion from the person model and compares. With ``{swap, color}`` for all three the
+mask would take from a person with only ``swap`` exactly the requests that help them once
+``color`` drops below ``d``, and ``color`` could not be estimated apart from ``swap`` (every
+action depending on one would depend on both). The robot's own actions need nothing from the person, so the mask
 can never disable them.
 
 The person
@@ -91,12 +91,9 @@ Rewards and episodes
 --------------------
 -1 a robot placement, -0.1 a request, -5 a robot swap; an extra -10 when the step (the robot's
 action and the person's turn) leaves the layout unchanged; +80 on reaching a goal layout, which
-ends the episode (``terminated``). Time limit ``max_steps`` = 50 *(capframe)*. Measured: from
-every board the robot alone reaches a goal within at most 4 of its own actions (3 from most
-boards; the planner's choices, ties taken the best way), so the limit never binds a sensible policy; with the paper's epsilon = 0.6 exploration
-around the random-capability policy episodes last 4.7-4.9 steps on average (99th percentile
-13-15) and none of 8,000 reached the limit; a purely random robot is cut off in 0.6-2.3 % of
-episodes. It keeps a lost episode's cost bounded (50 x -15 at worst).
+ends the episode (``terminated``). Time limit ``max_steps`` = 50 *(capframe)*: from every
+board the robot alone reaches a goal within 4 of its own actions, so the limit never binds a
+sensible policy, and it keeps a lost episode's cost bounded (50 x -15 at worst).
 
 State index
 -----------

@@ -21,7 +21,7 @@ keep the paper's ingredients (fixed start and goal, two doors that give shortcut
   nearly halve the number of steps. A person without ``fast`` tolerates one fast move (the
   distance becomes 1, which does not exceed 1) but a second in a row costs -50.
 
-Measured optimal returns (pre-trained greedy policy, doors closed at start): see the README.
+Optimal returns (pre-trained greedy policy, doors closed at start): docs/results/navigation.md.
 
 Dynamics (paper numbers as defaults, see :class:`NavigationParams`):
 

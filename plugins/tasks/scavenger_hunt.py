@@ -166,8 +166,8 @@ class ScavengerHuntParams:
     found_in_state: bool = False
     """Whether the found bits are part of the discrete state index (7,920 states instead of
     495). They are in the observation either way (the paper's state); they change values,
-    not the best check, and in the index they make online learning 16 times slower per
-    state (measured in docs/results/scavenger-hunt.md)."""
+    not the best check, and in the index they make online learning slower (each state is
+    visited less often; docs/results/scavenger-hunt.md)."""
     reward_drive_fast: float = -1.0
     """``drive_fast`` with ``d <= d_max`` after it."""
     reward_drive_slow: float = -2.0

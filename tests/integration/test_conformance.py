@@ -153,3 +153,22 @@ def test_boltzmann_action_probabilities_of_known_values():
         q.action_probabilities(0, [])
     with pytest.raises(ValueError, match="not a boolean mask"):
         q.action_probabilities(0, [True, False, True])
+
+
+def test_the_kits_import_nothing_from_the_built_in_plugins():
+    """The core gets the capability model of the evidence kit's shift check through the
+    registry (or a parameter), not by importing capframe_plugins."""
+    import ast
+
+    for path in sorted((ROOT / "capframe" / "testing").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] == "capframe_plugins" for n in names), path
+
+
+def test_the_evidence_kit_takes_the_model_as_a_parameter(bank):
+    spec = REG.get("evidence", "policy")
+    done = check_evidence_source(spec, REG.get("task", "navigation"), bank,
+                                 model_spec=REG.get("capability-model", "joint"))
+    assert "unchanged in effect by a constant shift" in done

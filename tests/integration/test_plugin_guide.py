@@ -8,10 +8,12 @@ import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from capframe.config import config_from_mapping
 from capframe.experiment import run_experiment
+from capframe.interfaces import EvidenceSource
 from capframe.plugins import build_registry
 from capframe.testing import check_task
 
@@ -236,3 +238,57 @@ def test_guide_task_contract(guide_module):
         if terminated or truncated:
             break
     assert terminated and s == 1
+
+
+def _section(title: str) -> str:
+    text = GUIDE.read_text()
+    start = text.index(title)
+    return text[start:text.index("\n## ", start + 1)]
+
+
+class SpyEvidence(EvidenceSource):
+    """An evidence source that keeps the contexts it was bound to."""
+
+    contexts: list = []
+
+    def bind(self, context):
+        super().bind(context)
+        SpyEvidence.contexts.append(context)
+
+    def log_likelihood(self, batch):
+        return np.zeros(self.context.capability_space.n_combinations)
+
+
+def make_spy(params):
+    return SpyEvidence()
+
+
+def test_the_guide_says_what_the_evidence_kit_binds(guide_module):
+    """§4 and §6 describe the kit's context as the kit builds it: a seeded rng and the
+    simulator, whose tasks are the simulated persons (what §6 tells a source to read)."""
+    from capframe.experiment import pretrain
+    from capframe.registry import ComponentSpec
+    from capframe.testing import check_evidence_source
+
+    reg = build_registry(extra_plugins=[guide_module])
+    bank = pretrain(config_from_mapping({"task": {"name": "doorbell"},
+                                         "pretrain": {"episodes": 20}}, registry=reg),
+                    workers=1)
+    SpyEvidence.contexts.clear()
+    check_evidence_source(ComponentSpec(name="spy", kind="evidence", factory=make_spy),
+                          reg.get("task", "doorbell"), bank)
+    ctx = SpyEvidence.contexts[0]
+    assert isinstance(ctx.rng, np.random.Generator)
+    assert [ctx.simulator(c).person_has("hear") for c in (0, 1)] == [False, True]
+
+    kits = _section("## 4. The other kinds")
+    evidence_kit = kits[kits.index("* Evidence source, bound to a context"):]
+    assert "no `rng`" not in evidence_kit
+    assert "`rng`" in evidence_kit and "seeded" in evidence_kit and "`simulator`" in evidence_kit
+    context = _section("## 6. An evidence source")
+    rng_item = context[context.index("* `rng`:"):context.index("* `initial_policy`:")]
+    assert "the evidence kit" not in rng_item.split("`None`")[1]  # not "None in the kit"
+    sim_item = context[context.index("* `simulator`:"):context.index("The rest of the batch")]
+    for promised in ("context.simulator(c)", "person_has", "transition_model()",
+                     "context.rng"):
+        assert promised in sim_item

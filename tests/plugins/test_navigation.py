@@ -87,6 +87,8 @@ def test_spaces_actions_and_capabilities():
     assert task.action_names == (
         "slow_north", "slow_east", "slow_south", "slow_west",
         "fast_north", "fast_east", "fast_south", "fast_west", "open_door")
+    assert task.action_names[task.OPEN_DOOR] == "open_door"
+    assert not task.has_action_validity  # the robot may ask anywhere (the paper's)
     assert task.n_discrete_states == 7 * 6 * 3 * 4 == 504
     box = task.observation_space
     assert box.shape == (5,) and box.dtype == np.float32

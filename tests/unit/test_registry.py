@@ -241,3 +241,49 @@ def test_a_third_party_task_gets_its_gym_id_registered():
     assert env.unwrapped.n == 4 and env.unwrapped.person_has("help")
     with pytest.raises(ConfigError, match="theirs/Chain-v0.m: unknown key; valid keys: n"):
         gym.make("theirs/Chain-v0", m=4)
+
+
+def test_a_renamed_key_is_still_accepted_under_its_old_name():
+    """The policy source's ``epsilon`` (the likelihood mixture, not the agent's exploration)
+    is now ``mixture``; configs and code written with the old name keep working."""
+    from capframe.registry import attrs_problems, parse_attrs
+    from capframe_plugins.evidence.policy import PolicyEvidenceParams
+
+    assert parse_attrs(PolicyEvidenceParams, {"epsilon": 0.2}, "evidence.0").mixture == 0.2
+    assert PolicyEvidenceParams(epsilon=0.1) == PolicyEvidenceParams(mixture=0.1)
+    assert PolicyEvidenceParams(mixture=0.3).epsilon == 0.3
+    assert attrs_problems(PolicyEvidenceParams, {"epsilon": 0.2, "mixture": 0.2},
+                          "evidence.0") == [
+        "evidence.0.epsilon: the old name of evidence.0.mixture; give only 'mixture'"]
+    assert attrs_problems(PolicyEvidenceParams, {"epsilon": 2.0}, "evidence.0") == [
+        "evidence.0.mixture: mixture must lie strictly between 0 and 1, got 2.0"]
+
+
+def test_union_types_are_checked_by_their_members():
+    import attrs
+
+    from capframe.registry import attrs_problems
+
+    @attrs.frozen
+    class P:
+        x: int | None = None
+        y: float | str = 0.0
+
+    assert attrs_problems(P, {"x": None, "y": "a"}, "p") == []
+    assert attrs_problems(P, {"x": 1.5, "y": [1]}, "p") == [
+        "p.x: expected int | None, got float 1.5", "p.y: expected float | str, got list [1]"]
+
+
+def test_a_component_that_cannot_be_pickled_says_which_and_why():
+    import pickle
+
+    from capframe.errors import ConfigError
+
+    spec = ComponentSpec(name="bell", kind="task", factory=lambda params, **k: None)
+    with pytest.raises(ConfigError, match=r"task 'bell': ComponentSpec.factory .*<lambda> "
+                                          r"cannot be pickled.*module level"):
+        pickle.dumps(spec)
+    with pytest.raises(pickle.PicklingError):
+        pickle.dumps(spec)
+    assert pickle.loads(pickle.dumps(ComponentSpec(name="ok", kind="task", factory=len))
+                        ).factory is len
