@@ -54,6 +54,12 @@ class DQNEnsemble(RowLearner):
         return self.members[0].gradient_steps
 
     @property
+    def _adam_t(self) -> int:
+        # the old name, read by experiments/dqn_fast_trace.py: remove once it reads
+        # gradient_steps
+        return self.gradient_steps
+
+    @property
     def steps(self) -> int:
         return self.members[0].steps
 

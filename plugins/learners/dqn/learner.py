@@ -142,6 +142,12 @@ class DQN(RowLearner):
         """Gradient steps since the network was built, loaded or copied."""
         return self.net.adam.t
 
+    @property
+    def _adam_t(self) -> int:
+        # the old name, read by experiments/dqn_fast_trace.py: remove once it reads
+        # gradient_steps
+        return self.gradient_steps
+
     def _new_buffer(self) -> ReplayBuffer:
         p = self.params
         return ReplayBuffer(p.buffer_size, self.n_actions, p.seed, self.device)
