@@ -14,6 +14,7 @@ asks for it.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import os
 import warnings
@@ -66,8 +67,27 @@ def _source_tree_plugins() -> list[str]:
     return list(data.get("project", {}).get("entry-points", {}).get(GROUP, {}).values())
 
 
+def _quarantine(provider: str, what: str, cause: BaseException | str, strict: bool,
+                own: bool, broken: list) -> None:
+    """A third-party plugin failed: a warning naming it, and it is left out (fatal with
+    ``CAPFRAME_STRICT_PLUGINS=1``, and always for capframe's own plugins: a bug)."""
+    if isinstance(cause, BaseException):
+        cause = f"{type(cause).__name__}: {cause}"
+    if strict or own:
+        raise PluginError(f"plugin {provider} {what}: {cause}")
+    warnings.warn(f"capframe plugin {provider} {what} and is left out: {cause}",
+                  PluginLoadWarning, stacklevel=3)
+    broken.append((provider, cause))
+
+
+PLUGIN_FAILURES = (Exception, SystemExit)
+"""What a plugin may raise that is its failure, not the user's wish to stop (a plugin that
+calls ``sys.exit`` at import must not end ``capframe plugins`` with exit 0 and no output)."""
+
+
 def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, list]:
-    """Build a plugin manager. Returns ``(pm, provider_of_plugin, broken)``."""
+    """Build a plugin manager. Returns ``(pm, provider_of_plugin, broken)``: every plugin
+    that failed to load or to validate is in ``broken`` and not registered."""
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
     providers: dict[int, str] = {}
@@ -88,13 +108,8 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
             if pm.is_registered(module):
                 continue
             pm.register(module, name=f"{dist}:{ep.name}")
-        except Exception as exc:  # a broken plugin must not take the host down silently
-            cause = f"{type(exc).__name__}: {exc}"
-            if strict or own:
-                raise PluginError(f"plugin {provider} failed to load: {cause}") from exc
-            warnings.warn(f"capframe plugin {provider} failed to load and is skipped: {cause}",
-                          PluginLoadWarning, stacklevel=2)
-            broken.append((provider, cause))
+        except PLUGIN_FAILURES as exc:  # a broken plugin must not take the host down
+            _quarantine(provider, "failed to load", exc, strict, own, broken)
             continue
         providers[id(module)] = provider
     if not found_own:  # running from a source tree that was not installed
@@ -106,39 +121,112 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
     for plugin in extra_plugins:
         pm.register(plugin)
         providers[id(plugin)] = f"in-process plugin {getattr(plugin, '__name__', plugin)!r}"
-    pm.check_pending()
+    _drop_unknown_hooks(pm, providers, strict, broken)
     return pm, providers, broken
 
 
+def _is_own(provider: str) -> bool:
+    return provider.startswith(f"{OWN_DISTRIBUTION} ")
+
+
+def _drop_unknown_hooks(pm, providers, strict: bool, broken: list) -> None:
+    """``pm.check_pending()``, one plugin at a time: a plugin implementing a hook that no
+    spec declares (a misspelled name) is left out, named, instead of failing every command."""
+    for name in list(vars(pm.hook)):
+        hook = getattr(pm.hook, name)
+        if name.startswith("_") or not isinstance(hook, pluggy.HookCaller) or hook.has_spec():
+            continue
+        for impl in hook.get_hookimpls():
+            if impl.optionalhook or not pm.is_registered(impl.plugin):
+                continue
+            provider = providers.get(id(impl.plugin), impl.plugin_name)
+            known = [n for n in vars(pm.hook) if getattr(pm.hook, n).has_spec()]
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            _quarantine(provider, f"implements {name!r}, which is no capframe hook{hint}",
+                        f"known hooks: {', '.join(sorted(known))}", strict,
+                        _is_own(provider), broken)
+            pm.unregister(impl.plugin)
+
+
+def _guard(impl, provider: str, kind: str, hook_name: str, strict: bool, broken: list,
+           failed: set) -> None:
+    """Wrap one registration hookimpl so that, called through pluggy, a plugin that
+    raises, returns no list, or returns something else than its kind's ``ComponentSpec``
+    answers nothing and is quarantined; each spec gets its provider."""
+    function = impl.function
+    own = _is_own(provider)
+
+    def guarded(*args, **kwargs):
+        if id(impl.plugin) in failed:
+            return None
+        try:
+            specs = function(*args, **kwargs)
+        except PLUGIN_FAILURES as exc:
+            problem = f"{hook_name}() raised {type(exc).__name__}: {exc}"
+        else:
+            problem = _specs_problem(specs, kind, hook_name)
+        if problem:
+            failed.add(id(impl.plugin))
+            _quarantine(provider, "registered nothing usable", problem, strict, own, broken)
+            return None
+        return [_with_provider(spec, provider) for spec in specs]
+
+    impl.function = guarded
+
+
+def _specs_problem(specs, kind: str, hook_name: str) -> str | None:
+    if not isinstance(specs, (list, tuple)):
+        return (f"{hook_name}() must return a list of ComponentSpec, got "
+                f"{type(specs).__name__}")
+    for spec in specs:
+        if not isinstance(spec, ComponentSpec) or spec.kind != kind:
+            return f"{hook_name}() returned {spec!r}; expected ComponentSpec(kind={kind!r}, ...)"
+    return None
+
+
 def build_registry(extra_plugins=()) -> Registry:
-    """Call every registration hook and collect the component records by kind."""
+    """Call every registration hook through pluggy and collect the component records by
+    kind. A third-party plugin that fails is quarantined (:func:`_quarantine`): the
+    components of every other plugin stay usable."""
     pm, providers, broken = get_plugin_manager(extra_plugins)
     strict = _flag("CAPFRAME_STRICT_PLUGINS")
     registry = Registry()
     registry.broken = broken
+    failed: set[int] = set()
     for kind, hook_name in HOOK_FOR_KIND.items():
         caller = getattr(pm.hook, hook_name)
         for impl in caller.get_hookimpls():
             provider = providers.get(id(impl.plugin), impl.plugin_name)
-            try:
-                specs = impl.function()
-            except Exception as exc:
-                raise PluginError(f"{provider}: {hook_name}() raised {type(exc).__name__}: {exc}") from exc
-            if not isinstance(specs, (list, tuple)):
-                raise PluginError(f"{provider}: {hook_name}() must return a list of ComponentSpec, "
-                                  f"got {type(specs).__name__}")
+            if impl.hookwrapper or getattr(impl, "wrapper", False):
+                continue
+            _guard(impl, provider, kind, hook_name, strict, broken, failed)
+        for specs in _call(caller, pm, providers, strict, broken):
             for spec in specs:
-                if not isinstance(spec, ComponentSpec) or spec.kind != kind:
-                    raise PluginError(
-                        f"{provider}: {hook_name}() returned {spec!r}; expected "
-                        f"ComponentSpec(kind={kind!r}, ...)")
-                registry.add(_with_provider(spec, provider),
-                             on_conflict="raise" if strict else "defer")
+                registry.add(spec, on_conflict="raise" if strict else "defer")
     _register_gym_ids(registry)
     for kind, name in registry.conflicts:
         warnings.warn(registry.conflict_message(kind, name) + "; runs that use it will fail",
                       PluginConflictWarning, stacklevel=2)
     return registry
+
+
+def _call(caller, pm, providers, strict: bool, broken: list) -> list:
+    """``caller()`` through pluggy; a hook wrapper that fails is quarantined and the call
+    made again without it."""
+    while True:
+        try:
+            return [specs for specs in caller() if specs is not None]
+        except PLUGIN_FAILURES as exc:
+            wrappers = [i for i in caller.get_hookimpls()
+                        if i.hookwrapper or getattr(i, "wrapper", False)]
+            if not wrappers:
+                raise
+            for impl in wrappers:
+                provider = providers.get(id(impl.plugin), impl.plugin_name)
+                _quarantine(provider, f"wraps {caller.name}() and failed", exc, strict,
+                            _is_own(provider), broken)
+                pm.unregister(impl.plugin)
 
 
 def _register_gym_ids(registry: Registry) -> None:

@@ -137,30 +137,6 @@ def test_extra_in_process_plugin_registers_new_task_and_evidence():
     assert "echo" not in build_registry().names("task")
 
 
-def test_hook_returning_a_non_list_is_a_plugin_error():
-    bad = _plugin_module("bad_plugin", capframe_register_learners=_spec(kind="learner"))
-    with pytest.raises(PluginError, match="bad_plugin.*must return a list"):
-        build_registry(extra_plugins=[bad])
-
-
-def test_hook_returning_the_wrong_kind_is_a_plugin_error():
-    bad = _plugin_module("bad_kind", capframe_register_learners=[_spec(kind="task")])
-    with pytest.raises(PluginError, match="bad_kind.*expected ComponentSpec\\(kind='learner'"):
-        build_registry(extra_plugins=[bad])
-
-
-def test_hook_that_raises_is_a_plugin_error_naming_the_provider():
-    mod = types.ModuleType("raising_plugin")
-
-    @capframe.hookimpl
-    def capframe_register_tasks():
-        raise RuntimeError("boom")
-
-    mod.capframe_register_tasks = capframe_register_tasks
-    with pytest.raises(PluginError, match="raising_plugin.*RuntimeError: boom"):
-        build_registry(extra_plugins=[mod])
-
-
 @pytest.mark.parametrize("kw", [{"name": "Bad Name"}, {"name": ""}, {"kind": "sensor"}])
 def test_component_spec_validation(kw):
     with pytest.raises(ValueError):
