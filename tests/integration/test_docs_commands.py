@@ -7,7 +7,8 @@ A command is a line (joined over trailing backslashes) of a ``sh``/``bash``/``co
   written), at reduced size: every ``configs/X.toml`` it names is replaced by a copy with one
   trial, a few episodes and a short pre-training; ``capframe run``/``pretrain`` also get
   ``--no-plots`` and the same sizes as ``--set`` (last, so that they win over the page's own
-  ``--set experiment.trials=20``); ``--trials N`` becomes 1 and ``--seeds`` keeps two seeds;
+  ``--set experiment.trials=20``); ``--trials N`` becomes 1 and ``--seeds`` keeps the first seed;
+  the bank check at the end of pre-training plays 2 greedy episodes instead of 100;
 * or listed in ``ELSEWHERE`` with the test that runs it (which must exist), and why not here.
 
 A command in no list fails the test: add it to ``ELSEWHERE`` with its test, or make sure it
@@ -63,7 +64,7 @@ ELSEWHERE = {
          "runs an experiment with the guide's plugin by name"),
 }
 
-TRIALS, EPISODES, EARLY, PRETRAIN = 1, 12, 4, 40
+TRIALS, EPISODES, EARLY, PRETRAIN = 1, 6, 3, 10
 REDUCE_SET = [f"experiment.trials={TRIALS}", f"experiment.episodes={EPISODES}",
               f"pretrain.episodes={PRETRAIN}"]
 
@@ -144,6 +145,18 @@ def _load_script(path: Path):
     return mod
 
 
+def _fewer_bank_check_episodes(monkeypatch) -> None:
+    """Pre-training ends by scoring every policy with every person on 100 greedy episodes
+    (the bank's greedy returns), whatever the pre-training size: 27,200 episodes for the
+    Scavenger Hunt's 17 policies. Here 2 episodes each do."""
+    from capframe import experiment
+
+    quality = getattr(experiment, "bank_quality", None)
+    if quality is not None:
+        monkeypatch.setattr(experiment, "bank_quality",
+                            lambda *a, **kw: quality(*a, **{**kw, "episodes": 2}))
+
+
 def _execute(command: str, work: Path, monkeypatch) -> None:
     words = shlex.split(command)
     args = []
@@ -173,7 +186,7 @@ def _execute(command: str, work: Path, monkeypatch) -> None:
             j = i + 1
             while j < len(argv) and argv[j].isdigit():
                 j += 1
-            argv[i + 1:j] = argv[i + 1:min(j, i + 3)]  # two seeds
+            argv[i + 1:j] = argv[i + 1:i + 2]  # one seed
             break
     if "--configs" in script.read_text() and "--configs" not in argv:
         argv += ["--configs", str(work / "configs")]  # a script that reads configs/ itself
@@ -201,6 +214,7 @@ def test_the_commands_of_each_page_run(page, tmp_path, monkeypatch):
     monkeypatch.chdir(work)
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setattr(sys, "path", [str(ROOT / "experiments"), *sys.path])
+    _fewer_bank_check_episodes(monkeypatch)
     for p, line, command in doc_commands():
         if p == page and _runnable(command) and command not in ELSEWHERE_NORM:
             start = time.perf_counter()
