@@ -21,9 +21,11 @@ Run: ``python benchmarks/bench_session_soak.py [--calls 10000000] [--warmup 2000
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import random
+import sys
 import time
 import tracemalloc
 
@@ -31,7 +33,7 @@ import numpy as np
 
 from capframe.bank import PolicyBank
 from capframe.session import Session
-from capframe_plugins.evidence.outcome import OutcomeEvidence
+from capframe_plugins.evidence.outcome import OutcomeEvidence, OutcomeEvidenceParams
 from capframe_plugins.evidence.policy import PolicyEvidence, PolicyEvidenceParams
 from capframe_plugins.learners.tabular_q import TabularQ
 from capframe_plugins.models.joint import JointCapabilityModel
@@ -54,16 +56,19 @@ def make_bank(task, seed: int = 0) -> PolicyBank:
     return PolicyBank(space, task.action_names, policies[:-1], policies[-1])
 
 
-def build(seed: int = 0, record_contributions: bool = False, bank: PolicyBank | None = None):
+def build(seed: int = 0, record_contributions: bool = False, bank: PolicyBank | None = None,
+          adapt: bool = True):
     """``(task, learner, session)``: the navigation task with person ``fast+open``, the
-    online learner and one Session with the recommended estimator."""
+    online learner and one Session with the recommended estimator (``adapt``: the outcome
+    source folds in the online outcomes, its default; each transition not seen before adds
+    an entry to its counts, bounded by the task's states, actions and outcomes)."""
     task = NavigationTask(capabilities="fast+open")
     task.reset_index(seed=seed)
     space = task.capability_space
     if bank is None:
         bank = make_bank(task, seed)
     learner = bank.initial_policy("random")
-    sources = [OutcomeEvidence(), PolicyEvidence(PolicyEvidenceParams(
+    sources = [OutcomeEvidence(OutcomeEvidenceParams(adapt=adapt)), PolicyEvidence(PolicyEvidenceParams(
         repeats="learned", variant="masked-combination", temperature=3.0))]
     model = JointCapabilityModel(space, space.independent_log_prior(0.8), change_rate=1e-4)
     session = Session.from_task(
@@ -73,9 +78,10 @@ def build(seed: int = 0, record_contributions: bool = False, bank: PolicyBank | 
     return task, learner, session
 
 
-def drive(task, learner, session, calls: int, rng: random.Random) -> int:
+def drive(task, learner, session, calls: int, rng: random.Random, learn: bool = True) -> int:
     """Make exactly ``calls`` ``observe`` calls (every step is observed: exploratory steps
-    are marked so); returns the number of posterior updates."""
+    are marked so); returns the number of posterior updates. ``learn=False``: the learner
+    does not update (its table and visit counts then allocate nothing either)."""
     rand = rng.random
     greedy, update, step, observe = (learner.greedy_action, learner.update, task.step_index,
                                      session.observe)
@@ -89,7 +95,8 @@ def drive(task, learner, session, calls: int, rng: random.Random) -> int:
         if observe(s, a, explore, enabled, next_observation=s2, reward=r,
                    terminated=terminated, truncated=truncated):
             updates += 1
-        update(s, a, r, s2, terminated, truncated, session.enabled_actions)
+        if learn:
+            update(s, a, r, s2, terminated, truncated, session.enabled_actions)
         s = task.reset_index() if terminated or truncated else s2
     return updates
 
@@ -100,12 +107,15 @@ def _rss_bytes() -> int:
 
 
 def soak(calls: int, warmup: int, samples: int = 10, use_tracemalloc: bool = False,
-         seed: int = 0, record_contributions: bool = False) -> dict:
+         seed: int = 0, record_contributions: bool = False, adapt: bool = True,
+         bank: PolicyBank | None = None, learn: bool = True) -> dict:
     """Warm up with ``warmup`` calls, then make ``calls`` more in ``samples`` chunks,
-    measuring memory after each. Returns the figures (bytes)."""
-    task, learner, session = build(seed, record_contributions)
+    measuring memory after each (and the blocks the interpreter has allocated,
+    ``sys.getallocatedblocks``, which counts live Python objects at no cost). Returns the
+    figures (bytes, blocks)."""
+    task, learner, session = build(seed, record_contributions, bank, adapt)
     rng = random.Random(seed)
-    drive(task, learner, session, warmup, rng)
+    drive(task, learner, session, warmup, rng, learn)
     if use_tracemalloc:
         tracemalloc.start()
 
@@ -113,22 +123,25 @@ def soak(calls: int, warmup: int, samples: int = 10, use_tracemalloc: bool = Fal
             return tracemalloc.get_traced_memory()[0]
     else:
         measure = _rss_bytes
-    base = measure()
+    gc.collect()
+    base, blocks0 = measure(), sys.getallocatedblocks()
     readings = []
     chunk, rest = divmod(calls, samples)
     t0 = time.perf_counter()
     updates = 0
     for i in range(samples):
-        updates += drive(task, learner, session, chunk + (i < rest), rng)
+        updates += drive(task, learner, session, chunk + (i < rest), rng, learn)
         readings.append(measure())
     elapsed = time.perf_counter() - t0
+    gc.collect()
+    blocks = sys.getallocatedblocks() - blocks0
     peak = tracemalloc.get_traced_memory()[1] if use_tracemalloc else max(readings)
     if use_tracemalloc:
         tracemalloc.stop()
     return {"calls": calls, "warmup": warmup, "measure": "tracemalloc" if use_tracemalloc
             else "rss", "base_bytes": base, "final_bytes": readings[-1],
             "growth_bytes": max(readings) - base, "peak_growth_bytes": peak - base,
-            "readings": readings, "updates": updates, "n_evidence": session.n_evidence,
+            "blocks_growth": blocks, "readings": readings, "updates": updates, "n_evidence": session.n_evidence,
             "calls_per_s": round(calls / elapsed) if elapsed > 0 else None,
             "pending": len(session._actions), "contributions": len(session.contributions)}
 
@@ -144,15 +157,19 @@ def main(argv=None) -> int:
     ap.add_argument("--limit-mb", type=float, default=1.0,
                     help="growth after warm-up that fails the soak (default 1 MB)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-adapt", action="store_true",
+                    help="outcome source without online adaptation (then nothing may grow)")
     args = ap.parse_args(argv)
     for name in ("calls", "warmup", "samples"):
         if getattr(args, name) < (1 if name != "warmup" else 0):
             ap.error(f"--{name} must be at least {1 if name != 'warmup' else 0}")
-    out = soak(args.calls, args.warmup, args.samples, args.tracemalloc, args.seed)
+    out = soak(args.calls, args.warmup, args.samples, args.tracemalloc, args.seed,
+               adapt=not args.no_adapt)
     growth_mb = out["growth_bytes"] / 1e6
     print(f"{out['calls']:,} observe calls after {out['warmup']:,} of warm-up "
           f"({out['calls_per_s']:,} calls/s, {out['updates']:,} updates): "
-          f"{out['measure']} growth {growth_mb:.3f} MB (limit {args.limit_mb} MB)")
+          f"{out['measure']} growth {growth_mb:.3f} MB (limit {args.limit_mb} MB), "
+          f"{out['blocks_growth']:,} more allocated blocks")
     print(json.dumps(out))
     return 0 if growth_mb <= args.limit_mb else 1
 

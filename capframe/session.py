@@ -40,13 +40,46 @@ def _reads(source: EvidenceSource) -> frozenset[str]:
     return declared
 
 
+_INF = float("inf")
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _index(value: Any, name: str, n: int) -> None:
+    """Raise the :class:`EvidenceError` for ``value``, which failed the fast check for an
+    index in ``0..n - 1``; return if it is valid after all (a numpy integer)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise EvidenceError(f"observe: {name} must be an integer index in 0..{n - 1}, got "
+                            f"{_short(value)} ({type(value).__name__})")
+    if not 0 <= value < n:
+        raise EvidenceError(f"observe: {name} {value!r} is out of range; valid: 0..{n - 1}")
+
+
+def _flag(value: Any, name: str) -> None:
+    if not isinstance(value, np.bool_):
+        raise EvidenceError(f"observe: {name} must be a bool (True or False), got "
+                            f"{_short(value)} ({type(value).__name__})")
+
+
+def _real(value: Any) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                    np.floating)) \
+            or not -_INF < value < _INF:
+        raise EvidenceError(f"observe: reward must be a finite real number, got "
+                            f"{_short(value)} ({type(value).__name__})")
+
+
 class Session:
     """Capability estimation alongside any learner."""
 
     def __init__(self, space: CapabilitySpace, requirements: np.ndarray, model: CapabilityModel,
                  sources: Sequence[EvidenceSource] = (), *, threshold: float = 0.5,
                  batch_length: int = 10, context: EvidenceContext | None = None,
-                 record_contributions: bool = False, weights: Sequence[float] | None = None):
+                 record_contributions: bool = False, weights: Sequence[float] | None = None,
+                 n_states: int | None = None):
         if not 0.0 <= threshold <= 1.0:
             raise ConfigError(f"threshold d must lie in [0, 1], got {threshold!r}")
         if not isinstance(batch_length, int) or batch_length < 1:
@@ -88,6 +121,16 @@ class Session:
                                       requirements=self.requirements)
         for src in self.sources:
             src.bind(context)
+        if n_states is None:  # observations are state indices where the task has them
+            n_states = int(getattr(context.task, "n_discrete_states", 0) or 0)
+        if isinstance(n_states, bool) or not isinstance(n_states, (int, np.integer)) or \
+                n_states < 0:
+            raise ConfigError(f"n_states must be a non-negative integer (0: observations are "
+                              f"not state indices), got {n_states!r}")
+        self.n_states = int(n_states)
+        """Observations (and next observations) must be integer state indices in
+        ``0..n_states - 1``; 0: observations of any kind, unchecked. Default: the task's
+        ``n_discrete_states`` (with :meth:`from_task`), else 0."""
         self._obs: list = []
         self._actions: list[int] = []
         self._enabled: list = []
@@ -176,7 +219,35 @@ class Session:
         what followed: ``next_observation``, ``reward``, ``terminated``, ``truncated``.
         Exploratory steps are dropped unless a source reads them
         (:attr:`wants_exploratory`). Returns True when this step completed a batch and the
-        posterior was updated."""
+        posterior was updated.
+
+        Every argument is checked first, and a bad one raises :class:`EvidenceError` naming
+        it, its value and what is valid, with the pending batch unchanged: ``action`` an
+        integer in ``0..n_actions - 1`` (Python or numpy, never a bool or float);
+        ``observation`` and ``next_observation`` the same in ``0..n_states - 1`` when
+        :attr:`n_states` is set; ``enabled`` indices in range or a bool mask of length
+        ``n_actions``; ``reward`` a finite real number; the flags bools."""
+        n = self.n_actions
+        if type(action) is not int or not 0 <= action < n:
+            _index(action, "action", n)
+        ns = self.n_states
+        if ns and (type(observation) is not int or not 0 <= observation < ns):
+            _index(observation, "observation", ns)
+        if type(exploratory) is not bool:
+            _flag(exploratory, "exploratory")
+        if type(terminated) is not bool:
+            _flag(terminated, "terminated")
+        if type(truncated) is not bool:
+            _flag(truncated, "truncated")
+        if reward is not None and (type(reward) is not float or not -_INF < reward < _INF):
+            _real(reward)
+        if ns and next_observation is not None and (type(next_observation) is not int or
+                                                    not 0 <= next_observation < ns):
+            _index(next_observation, "next_observation", ns)
+        if enabled is None or enabled is self.enabled_actions:
+            row = self.enabled_mask  # shared, read-only bool row
+        else:
+            row = self._as_row(enabled)
         if exploratory and not self.wants_exploratory:
             return False
         if self.wants_outcomes:
@@ -193,10 +264,7 @@ class Session:
             self._truncated.append(truncated)
         self._obs.append(observation)
         self._actions.append(action)
-        if enabled is None or enabled is self.enabled_actions:
-            self._enabled.append(self.enabled_mask)  # shared, read-only bool row
-        else:
-            self._enabled.append(self._as_row(enabled))
+        self._enabled.append(row)
         self._extras.append(extra)
         self._explored.append(bool(exploratory))
         self.n_steps += 1
@@ -210,31 +278,54 @@ class Session:
         return False
 
     def _as_row(self, enabled) -> np.ndarray:
-        arr = np.asarray(enabled)
+        """``enabled`` (action indices or a bool mask) as a new bool row, checked."""
+        n = self.n_actions
+        if type(enabled) is list and all(type(a) is int for a in enabled):  # the usual case
+            if enabled and (min(enabled) < 0 or max(enabled) >= n):
+                bad = [a for a in enabled if not 0 <= a < n]
+                raise EvidenceError(f"observe: enabled holds action index {bad[0]!r}, out of "
+                                    f"range; valid: 0..{n - 1}")
+            row = np.zeros(n, dtype=bool)
+            row[enabled] = True
+            return row
+        what = (f"observe: enabled must be a sequence of integer action indices in "
+                f"0..{n - 1} or a bool mask of length {n}")
+        if isinstance(enabled, (str, bytes)) or not isinstance(enabled, (Sequence, np.ndarray)):
+            raise EvidenceError(f"{what}, got {type(enabled).__name__} {_short(enabled)}")
+        if not isinstance(enabled, np.ndarray):
+            bools = [isinstance(a, (bool, np.bool_)) for a in enabled]
+            if any(bools) and not all(bools):
+                raise EvidenceError(f"{what}, got a mix of bools and integers: "
+                                    f"{_short(enabled)}")
+        try:
+            arr = np.asarray(enabled)
+        except (ValueError, TypeError) as exc:  # ragged
+            raise EvidenceError(f"{what}, got {_short(enabled)} ({exc})") from None
+        if arr.ndim != 1:
+            raise EvidenceError(f"{what} (1-d), got shape {arr.shape}")
         if arr.dtype == bool:
+            if len(arr) != n:
+                raise EvidenceError(f"observe: enabled is a bool mask of length {len(arr)}; "
+                                    f"expected length {n} (one entry per action)")
             return arr.copy()
-        row = np.zeros(self.n_actions, dtype=bool)
-        row[arr.astype(np.intp)] = True
+        if arr.size == 0:
+            return np.zeros(n, dtype=bool)
+        if arr.dtype.kind not in "iu":
+            raise EvidenceError(f"{what}; got dtype {arr.dtype}: {_short(enabled)} (a float "
+                                "index is never rounded)")
+        bad = arr[(arr < 0) | (arr >= n)]
+        if bad.size:
+            raise EvidenceError(f"observe: enabled holds action index {bad[0].item()!r}, out "
+                                f"of range; valid: 0..{n - 1}")
+        row = np.zeros(n, dtype=bool)
+        row[arr] = True
         return row
 
     def _mask_rows(self) -> np.ndarray:
         first = self._enabled[0]
-        if isinstance(first, np.ndarray) and all(e is first for e in self._enabled):
+        if all(e is first for e in self._enabled):
             return np.broadcast_to(first, (len(self._enabled), self.n_actions))
-        rows = []
-        cache: dict[int, np.ndarray] = {}
-        for e in self._enabled:
-            row = cache.get(id(e))
-            if row is None:
-                arr = np.asarray(e)
-                if arr.dtype == bool:
-                    row = arr
-                else:
-                    row = np.zeros(self.n_actions, dtype=bool)
-                    row[arr.astype(np.intp)] = True
-                cache[id(e)] = row
-            rows.append(row)
-        return np.stack(rows)
+        return np.stack(self._enabled)
 
     def flush(self) -> None:
         """Score the pending pairs now (even if fewer than ``l``) and update."""
@@ -293,8 +384,24 @@ class Session:
         return p @ self.space.bits / p.sum()
 
     def add_evidence(self, log_likelihood: np.ndarray, source: str = "external") -> None:
-        """Add a log-likelihood vector from outside (e.g. a detector), immediately."""
-        ll = np.asarray(log_likelihood, dtype=np.float64)
+        """Add a log-likelihood vector from outside (e.g. a detector), immediately: one real
+        number per combination (float or integer dtype; finite, or ``-inf`` to rule a
+        combination out; NaN and ``+inf`` are refused, as are strings, bools and complex
+        numbers, never parsed). The pending batch is not touched."""
+        if not isinstance(source, str):
+            raise EvidenceError(f"add_evidence: source must be a name (str), got "
+                                f"{_short(source)}")
+        try:
+            arr = np.asarray(log_likelihood)
+        except (ValueError, TypeError) as exc:  # ragged
+            raise EvidenceError(f"add_evidence from {source!r}: log_likelihood must be "
+                                f"{self.space.n_combinations} real numbers, got "
+                                f"{_short(log_likelihood)} ({exc})") from None
+        if arr.dtype.kind not in "iuf":
+            raise EvidenceError(f"add_evidence from {source!r}: log_likelihood must hold real "
+                                f"numbers (a float or integer dtype), got dtype {arr.dtype}: "
+                                f"{_short(log_likelihood)}")
+        ll = arr.astype(np.float64)
         self._check(ll, source)
         self._apply(ll, source)
 
