@@ -45,7 +45,7 @@ gamma = 0.95
 
 [agent]
 epsilon = 0.4
-k = 0.75
+advice = 0.75
 prior = {PRIOR}
 batch_length = {BATCH}
 

@@ -728,7 +728,7 @@ def test_color_changes_the_optimal_policy(first_actions):
 def test_quick_experiment_end_to_end(tmp_path):
     cfg = load_config(REPO / "configs" / "manipulation-quick.toml", overrides={
         "experiment.trials": 1, "experiment.episodes": 40, "pretrain.episodes": 800})
-    assert cfg.agent.epsilon == 0.6 and cfg.agent.k == 0.7 and cfg.agent.prior == 0.8
+    assert cfg.agent.epsilon == 0.6 and cfg.agent.advice == 0.7 and cfg.agent.prior == 0.8
     assert (cfg.learner.params.alpha, cfg.learner.params.gamma) == (0.1, 0.95)
     summary = run_experiment(cfg, tmp_path / "run", plots=False, workers=1, log=lambda s: None)
     assert set(summary["agents"]) == {"rl", "rlc", "rlc-kexp"}
@@ -753,7 +753,7 @@ def test_both_configs_are_the_papers_parameters():
         cfg = load_config(REPO / "configs" / name)
         assert cfg.task.name == "manipulation"
         assert (cfg.learner.params.alpha, cfg.learner.params.gamma) == (0.1, 0.95)
-        assert (cfg.agent.epsilon, cfg.agent.k, cfg.agent.prior) == (0.6, 0.7, 0.8)
+        assert (cfg.agent.epsilon, cfg.agent.advice, cfg.agent.prior) == (0.6, 0.7, 0.8)
         assert cfg.agent.batch_length == 10 and cfg.agent.threshold == 0.5
         assert cfg.experiment.plot_combinations == ("none", "swap")
     full = load_config(REPO / "configs" / "manipulation.toml")

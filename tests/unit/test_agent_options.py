@@ -208,7 +208,7 @@ def test_guided_advice_is_never_evidence():
     rec = Recorder()
     session = Session.from_task(task, JointCapabilityModel(space), [rec], bank=bank,
                                 batch_length=1)
-    params = AgentParams(epsilon=1.0, k=1.0, k_decay=10_000, evidence_min_visits=0)
+    params = AgentParams(epsilon=1.0, advice=1.0, advice_decay=10_000, evidence_min_visits=0)
     result = run_online(task, _learner(Q_RIGHT), session, bank, params, 3,
                         random.Random(0), guided=True)
     assert result.returns == [1.0] * 3  # the advice (always right) reached the goal

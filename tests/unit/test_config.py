@@ -207,11 +207,11 @@ def test_set_reaches_into_the_evidence_array_and_reports_bad_parents(tmp_path):
 
 
 def test_range_errors_are_reported_per_field(tmp_path):
-    path = _write(tmp_path, '[task]\nname = "navigation"\n[agent]\nk = -1\nprior = 1.0\n')
+    path = _write(tmp_path, '[task]\nname = "navigation"\n[agent]\nadvice = -1\nprior = 1.0\n')
     with pytest.raises(ConfigError) as exc:
         load_config(path)
     assert exc.value.problems == [
-        "agent.k: k must lie in [0, 1], got -1",
+        "agent.advice: advice must lie in [0, 1], got -1",
         "agent.prior: prior must lie strictly between 0 and 1, got 1.0",
     ]
 
