@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -165,3 +165,15 @@ def read_outcomes(arrays: dict, meta: dict, path) -> OutcomeCounts | None:
         raise CheckpointError(f"{path}: outcome counts format: saved {version!r}, expected "
                               f"{OUTCOME_FORMAT}")
     return OutcomeCounts.from_arrays(arrays, "outcomes.", where=str(path))
+
+
+class BankBuilder(Protocol):
+    """A learner's own kind of policy bank, returned by the ``capframe_policy_bank`` hook
+    (:mod:`capframe.hookspecs`) for learners whose bank is not one pre-trained learner per
+    combination (e.g. one capability-conditioned network)."""
+
+    def pretrain(self, cfg, workers: int | None = None) -> PolicyBank:
+        """Pre-train the bank of experiment config ``cfg``."""
+
+    def load(self, cfg, path) -> PolicyBank:
+        """Load a bank :meth:`pretrain` made and saved, checked against ``cfg``."""

@@ -11,6 +11,7 @@ from typing import Any
 
 import attrs
 
+from capframe.bank import BankBuilder
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
 from capframe.errors import ConfigError, PluginError, UnknownComponentError
 from capframe.registry import ComponentSpec, Registry, parse_attrs
@@ -180,6 +181,9 @@ class Component:
     weight: float = 1.0
     """Evidence sources only: tempering, the session multiplies the source's log-likelihood
     by it (``log post = log prior + sum_s w_s L_s``)."""
+    bank: "BankBuilder | None" = None
+    """Learners only: the learner's own kind of policy bank (the ``capframe_policy_bank``
+    hook), ``None`` for the default one."""
 
 
 def recommended_evidence() -> list[dict[str, Any]]:
@@ -297,6 +301,8 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
     task = _component(registry, "task", data.get("task"), "task", None, problems)
     learner = _component(registry, "learner", data.get("learner"), "learner", "tabular-q",
                          problems)
+    if learner is not None:
+        learner = attrs.evolve(learner, bank=registry.banks.get(learner.name))
     model = _component(registry, "capability-model", data.get("capability_model"),
                        "capability_model", "joint", problems)
     ev_tables = data.get("evidence", recommended_evidence())

@@ -107,9 +107,9 @@ def _pretrain_job(args):
 
 def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     """One policy per combination plus the random-capability one (paper §V-B), or the
-    learner's own kind of bank when its spec has one (``ComponentSpec.bank``)."""
-    if cfg.learner.spec.bank is not None:
-        return cfg.learner.spec.bank.pretrain(cfg, workers)
+    learner's own kind of bank when it has one (the ``capframe_policy_bank`` hook)."""
+    if cfg.learner.bank is not None:
+        return cfg.learner.bank.pretrain(cfg, workers)
     probe = make_task(cfg)
     space = probe.capability_space
     n = space.n_combinations
@@ -156,8 +156,8 @@ def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes
 
 
 def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
-    if cfg.learner.spec.bank is not None:
-        return cfg.learner.spec.bank.load(cfg, path)
+    if cfg.learner.bank is not None:
+        return cfg.learner.bank.load(cfg, path)
     probe = make_task(cfg)
     return PolicyBank.load(path, probe.capability_space, probe.action_names,
                            lambda: make_learner(cfg, probe), expected_meta=bank_meta(cfg))

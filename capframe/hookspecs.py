@@ -59,3 +59,16 @@ def capframe_register_capability_models():
     ``factory(params, space, log_prior)`` must return a
     :class:`capframe.interfaces.CapabilityModel` over ``space`` starting at ``log_prior``.
     """
+
+
+# --------------------------------------------------------------------------------------
+# A learner's own kind of policy bank
+# --------------------------------------------------------------------------------------
+
+
+@hookspec(firstresult=True)
+def capframe_policy_bank(learner: str):
+    """Return the :class:`~capframe.bank.BankBuilder` of the learner named ``learner`` when
+    its policy bank is not the default (one learner pre-trained per combination plus the
+    random-capability one), else ``None``. The first answer that is not ``None`` wins.
+    """

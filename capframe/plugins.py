@@ -204,11 +204,37 @@ def build_registry(extra_plugins=()) -> Registry:
         for specs in _call(caller, pm, providers, strict, broken):
             for spec in specs:
                 registry.add(spec, on_conflict="raise" if strict else "defer")
+    _collect_banks(pm, providers, registry, strict, broken)
     _register_gym_ids(registry)
     for kind, name in registry.conflicts:
         warnings.warn(registry.conflict_message(kind, name) + "; runs that use it will fail",
                       PluginConflictWarning, stacklevel=2)
     return registry
+
+
+def _collect_banks(pm, providers, registry: Registry, strict: bool, broken: list) -> None:
+    """Ask the ``capframe_policy_bank`` hook, through pluggy, for each learner's bank; a
+    plugin whose answer raises is quarantined, and the learner keeps the default bank."""
+    caller = pm.hook.capframe_policy_bank
+    for impl in caller.get_hookimpls():
+        if impl.hookwrapper or getattr(impl, "wrapper", False):
+            continue
+        provider = providers.get(id(impl.plugin), impl.plugin_name)
+        function = impl.function
+
+        def guarded(*args, _function=function, _provider=provider, **kwargs):
+            try:
+                return _function(*args, **kwargs)
+            except PLUGIN_FAILURES as exc:
+                _quarantine(_provider, "failed in capframe_policy_bank()", exc, strict,
+                            _is_own(_provider), broken)
+                return None
+
+        impl.function = guarded
+    for name in registry.names("learner"):
+        builder = caller(learner=name)
+        if builder is not None:
+            registry.banks[name] = builder
 
 
 def _call(caller, pm, providers, strict: bool, broken: list) -> list:

@@ -48,10 +48,6 @@ class ComponentSpec:
     """One line shown by ``capframe plugins``."""
     gym_id: str | None = None
     """For tasks: the gymnasium id (``capframe/Name-v0``)."""
-    bank: Any = None
-    """For learners whose policy bank is not one learner per combination (e.g. one
-    capability-conditioned network): an object with ``pretrain(cfg, workers) -> PolicyBank``
-    and ``load(cfg, path) -> PolicyBank``. ``None``: the default bank."""
     provider: str = "?"
     """Filled in by the registry: ``distribution version (entry point)``."""
 
@@ -96,6 +92,9 @@ class Registry:
         """``(provider, cause)`` of plugins that failed to load (reported when needed)."""
         self.conflicts: dict[tuple[str, str], list[str]] = {}
         """``(kind, name) -> providers`` of names claimed more than once (see :meth:`add`)."""
+        self.banks: dict[str, Any] = {}
+        """Learner name -> its :class:`~capframe.bank.BankBuilder`, for learners whose
+        bank is not the default (the ``capframe_policy_bank`` hook)."""
 
     def add(self, spec: ComponentSpec, *, on_conflict: str = "raise") -> None:
         """Add a component. A name already taken in its kind raises :class:`PluginError`

@@ -54,7 +54,13 @@ def capframe_register_learners():
                       description="torch DQN on the task's state features (one network per "
                                   "policy)"),
         ComponentSpec(name="dqn-conditioned", kind="learner", factory=conditioned_learner,
-                      params=DQNParams, bank=ConditionedBankBuilder,
+                      params=DQNParams,
                       description="torch DQN Q(s, c): one capability-conditioned network as "
                                   "the whole policy bank"),
     ]
+
+
+@capframe.hookimpl
+def capframe_policy_bank(learner: str):
+    """``dqn-conditioned`` is its own bank: one network for every combination."""
+    return ConditionedBankBuilder if learner == "dqn-conditioned" else None

@@ -195,8 +195,8 @@ class _ConditionedTask:
 
 class ConditionedBankBuilder:
     """How ``dqn-conditioned`` makes its own kind of bank: pre-train the one network
-    (:meth:`pretrain`) or load it (:meth:`load`). Today the component's
-    ``ComponentSpec.bank``."""
+    (:meth:`pretrain`) or load it (:meth:`load`); the package's ``capframe_policy_bank``
+    hook returns it for ``dqn-conditioned``."""
 
     @staticmethod
     def pretrain(cfg, workers=None) -> ConditionedBank:
