@@ -45,7 +45,6 @@ def check_evidence_source(spec, task_spec, bank, seed: int = 0,
     context it is bound to has a seeded ``rng`` and a ``simulator``, as in an experiment.
     Returns the names of the checks, or raises :class:`ConformanceError` with all of
     them."""
-    from capframe.interfaces import EvidenceBatch, EvidenceContext
     from capframe.session import _reads
 
     if model_spec is None:
@@ -55,43 +54,20 @@ def check_evidence_source(spec, task_spec, bank, seed: int = 0,
     kit = Kit(spec)
     task = task_spec.factory(task_spec.params())
     src = spec.factory(spec.params())
-    n_actions = task.action_space.n
     reads = _reads(src)
-
-    def simulator(c):
-        return task_spec.factory(task_spec.params(), capabilities=c)
-
-    def bind():  # a fresh, seeded context: "deterministic" means same batch, same seed
-        src.bind(EvidenceContext(capability_space=task.capability_space, n_actions=n_actions,
-                                 bank=bank, task=task, requirements=task.requirement_matrix,
-                                 rng=np.random.default_rng(seed), simulator=simulator,
-                                 initial_policy=getattr(bank, "random_policy", None)))
-
     cues = "extras" in reads and getattr(task, "has_cues", False)
     seen = ""
     if cues or "outcomes" in reads:
         seen = (" (on a seeded rollout with the task's "
                 + " and ".join(w for w, on in (("cues", cues), ("outcomes", "outcomes" in reads))
                                if on) + ")")
-
-    def make_batch():
-        rng = np.random.default_rng(seed)
-        if seen:
-            return _rollout_batch(task, rng, n_actions, cues, reads, seed)
-        return EvidenceBatch.of(rng.integers(task.n_discrete_states, size=10).tolist(),
-                                rng.integers(n_actions, size=10),
-                                np.ones((10, n_actions), bool))
-
     scored: dict = {}
 
     def score():
         try:
             with no_global_random(kit.title):
-                bind()
-                batch = make_batch()
-                scored["ll"] = np.asarray(src.log_likelihood(batch), dtype=float)
-                bind()
-                scored["again"] = np.asarray(src.log_likelihood(batch), dtype=float)
+                scored.update(_score_twice(src, task, task_spec, bank, seed, cues, reads,
+                                           rollout=bool(seen)))
         except ConformanceError as exc:  # the global generators: a check of its own
             scored["global"] = exc
         ll, n = scored["ll"], task.capability_space.n_combinations
@@ -111,17 +87,48 @@ def check_evidence_source(spec, task_spec, bank, seed: int = 0,
             raise scored["global"]
 
     kit.check("no draws from the global random generators", global_generators)
-
-    def shift():
-        space = task.capability_space
-        a, b = (model_spec.factory(model_spec.params(), space=space,
-                                   log_prior=space.independent_log_prior(0.8))
-                for _ in range(2))
-        a.update(ll)
-        b.update(ll + 123.0)
-        require(np.allclose(a.probabilities, b.probabilities, atol=1e-12),
-                "a constant shift mattered")
-
-    kit.check("unchanged in effect by a constant shift", shift)
+    kit.check("unchanged in effect by a constant shift",
+              lambda: _shift_changes_nothing(model_spec, task.capability_space, ll))
     kit.check(PICKLES, lambda: check_pickles(spec))
     return kit.finish()
+
+
+def _score_twice(src, task, task_spec, bank, seed: int, cues: bool, reads, rollout: bool
+                 ) -> dict:
+    """Bind ``src`` to a fresh, seeded context, score a batch, bind afresh, score it again:
+    "deterministic" means same batch, same seed."""
+    from capframe.interfaces import EvidenceBatch, EvidenceContext
+
+    n_actions = task.action_space.n
+
+    def simulator(c):
+        return task_spec.factory(task_spec.params(), capabilities=c)
+
+    def bind():
+        src.bind(EvidenceContext(capability_space=task.capability_space, n_actions=n_actions,
+                                 bank=bank, task=task, requirements=task.requirement_matrix,
+                                 rng=np.random.default_rng(seed), simulator=simulator,
+                                 initial_policy=getattr(bank, "random_policy", None)))
+
+    bind()
+    rng = np.random.default_rng(seed)
+    if rollout:
+        batch = _rollout_batch(task, rng, n_actions, cues, reads, seed)
+    else:
+        batch = EvidenceBatch.of(rng.integers(task.n_discrete_states, size=10).tolist(),
+                                 rng.integers(n_actions, size=10),
+                                 np.ones((10, n_actions), bool))
+    out = {"ll": np.asarray(src.log_likelihood(batch), dtype=float)}
+    bind()
+    out["again"] = np.asarray(src.log_likelihood(batch), dtype=float)
+    return out
+
+
+def _shift_changes_nothing(model_spec, space, ll) -> None:
+    a, b = (model_spec.factory(model_spec.params(), space=space,
+                               log_prior=space.independent_log_prior(0.8))
+            for _ in range(2))
+    a.update(ll)
+    b.update(ll + 123.0)
+    require(np.allclose(a.probabilities, b.probabilities, atol=1e-12),
+            "a constant shift mattered")

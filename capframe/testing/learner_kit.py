@@ -99,23 +99,8 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
     perturbed = {k: (v + rng.normal(size=v.shape)).astype(v.dtype)
                  if np.issubdtype(v.dtype, np.floating) else v for k, v in sa.items()}
 
-    def round_trip():
-        import tempfile
-        from pathlib import Path
-
-        a.load_state_dict(perturbed)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "learner.npz"
-            a.save(path)
-            c = make()
-            c.load(path)
-        sc = c.state_dict()
-        require(all(np.array_equal(sc[k], perturbed[k]) for k in perturbed),
-                "save/load changed the parameters")
-        require([c.greedy_action(s) for s in states] == [a.greedy_action(s) for s in states],
-                "save/load changed the actions")
-
-    kit.check("save/load round trip keeps parameters and actions", round_trip)
+    kit.check("save/load round trip keeps parameters and actions",
+              lambda: _round_trip(a, make, states, perturbed))
 
     def values():
         for s in states:
@@ -129,6 +114,23 @@ def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
               lambda: _check_probabilities(a, chain, states, perturbed))
     kit.check(PICKLES, lambda: check_pickles(spec))
     return kit.finish()
+
+
+def _round_trip(a, make, states, perturbed) -> None:
+    import tempfile
+    from pathlib import Path
+
+    a.load_state_dict(perturbed)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "learner.npz"
+        a.save(path)
+        c = make()
+        c.load(path)
+    sc = c.state_dict()
+    require(all(np.array_equal(sc[k], perturbed[k]) for k in perturbed),
+            "save/load changed the parameters")
+    require([c.greedy_action(s) for s in states] == [a.greedy_action(s) for s in states],
+            "save/load changed the actions")
 
 
 def _check_probabilities(a, chain, states, perturbed) -> None:

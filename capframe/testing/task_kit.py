@@ -28,113 +28,119 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     dynamics or the rewards, and a long random run that stays finite. Every check runs;
     returns the names of the checks, or raises :class:`ConformanceError` with all of them,
     passed and failed."""
-    from gymnasium.utils.env_checker import check_env
-
     kit = Kit(spec)
     built: dict = {}
-
-    def build():
-        built["probe"] = spec.factory(spec.params())
-        built["envs"] = [spec.factory(spec.params(), capabilities=c)
-                         for c in range(built["probe"].capability_space.n_combinations)]
-
-    kit.prerequisite("the factory builds the task for every combination", build)
+    kit.prerequisite("the factory builds the task for every combination",
+                     lambda: built.update(_build(spec)))
     probe, envs = built["probe"], built["envs"]
-    space = probe.capability_space
-
-    def env_checker():
-        for e in envs:
-            check_env(e, skip_render_check=True)
-
-    kit.check("gymnasium check_env for every combination", env_checker)
-
-    def spaces():
-        for e in envs[1:]:
-            require(e.observation_space == envs[0].observation_space,
-                    "observation spaces differ")
-            require(e.action_space == envs[0].action_space, "action spaces differ")
-
-    kit.check("the same spaces for every combination", spaces)
-    kit.check("one name and one requirement set per action",
-              lambda: require(len(probe.action_names) == probe.action_space.n,
-                              "one name per action"))
-
-    def rollout(env, seed):
-        rng = np.random.default_rng(seed)
-        obs, _ = env.reset(seed=seed)
-        out = [np.asarray(obs).tolist()]
-        for _ in range(200):
-            obs, r, te, tr, _ = env.step(int(rng.integers(env.action_space.n)))
-            out.append((np.asarray(obs).tolist(), r, te, tr))
-            if te or tr:
-                obs, _ = env.reset()
-                out.append(np.asarray(obs).tolist())
-        return out
-
-    def determinism():
-        with no_global_random(f"task {spec.name!r}",
-                              "the task's own generator, self._rng (see Task._begin_episode)"):
-            for c, e in enumerate(envs):
-                f = spec.factory(spec.params(), capabilities=c)
-                require(rollout(e, seed) == rollout(f, seed),
-                        f"combination {c}: same seed, other rollout")
-
-    kit.check("the same seed gives the same rollout", determinism)
     env = envs[-1]
-
-    def round_trip():
-        check_pickles(spec)
-        env.reset(seed=seed)
-        clone = pickle.loads(pickle.dumps(env))  # our own bytes, just made: no foreign file
-        rng = np.random.default_rng(seed)
-        for _ in range(100):
-            a = int(rng.integers(env.action_space.n))
-            x, y = env.step(a), clone.step(a)
-            require(np.array_equal(x[0], y[0]) and x[1:4] == y[1:4], "pickled copy diverges")
-            if x[2] or x[3]:
-                env.reset(), clone.reset()
-
-    kit.check("factory, params and task pickle; a round trip keeps behaviour", round_trip)
-    a_rng = np.random.default_rng(seed)
-
-    def fast_path():
-        obs, info = env.reset(seed=seed)
-        require(env.discretize(obs) == info["state_index"],
-                "discretize(reset obs) != state index")
-        _in_range(env, info["state_index"], "reset")
-        for _ in range(200):
-            a = int(a_rng.integers(env.action_space.n))
-            obs, r, te, tr, info = env.step(a)
-            require(env.discretize(obs) == info["state_index"],
-                    "discretize(obs) != state index")
-            _in_range(env, info["state_index"], f"step({a})")
-            if te or tr:
-                obs, info = env.reset()
-                require(env.discretize(obs) == info["state_index"],
-                        "discretize(reset obs) differs")
-
-    kit.check("discretize(observation) agrees with the fast path", fast_path)
-    kit.check("each declared capability changes the dynamics or the rewards",
-              lambda: _each_capability_matters(spec, space, seed))
+    a_rng = np.random.default_rng(seed)  # one stream: the fast-path run, then the long run
+    checks = [
+        ("gymnasium check_env for every combination", lambda: _env_checker(envs)),
+        ("the same spaces for every combination", lambda: _same_spaces(envs)),
+        ("one name and one requirement set per action",
+         lambda: require(len(probe.action_names) == probe.action_space.n,
+                         "one name per action")),
+        ("the same seed gives the same rollout", lambda: _determinism(spec, envs, seed)),
+        ("factory, params and task pickle; a round trip keeps behaviour",
+         lambda: _round_trip(spec, env, seed)),
+        ("discretize(observation) agrees with the fast path",
+         lambda: _fast_path(env, a_rng, seed)),
+        ("each declared capability changes the dynamics or the rewards",
+         lambda: _each_capability_matters(spec, probe.capability_space, seed)),
+    ]
     if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
-        kit.check("cues: declared, finite or NaN, and asking for them changes no rollout",
-                  lambda: _check_cues(spec, space, seed))
-
-    def long_run():
-        total = 0.0
-        env.reset_index(seed=seed)
-        for _ in range(n_steps):
-            a = int(a_rng.integers(env.action_space.n))
-            s, r, te, tr = env.step_index(a)
-            require(np.isfinite(r), "non-finite reward")
-            _in_range(env, s, f"step_index({a})")
-            total += r
-            if te or tr:
-                env.reset_index()
-        require(np.isfinite(total), "the total reward of the random run is not finite")
-
-    kit.check(f"{n_steps} random steps stay finite", long_run)
+        checks.append(("cues: declared, finite or NaN, and asking for them changes no rollout",
+                       lambda: _check_cues(spec, probe.capability_space, seed)))
+    checks.append((f"{n_steps} random steps stay finite and in range",
+                   lambda: _long_run(env, a_rng, n_steps, seed)))
+    for name, fn in checks:
+        kit.check(name, fn)
     return kit.finish()
+
+
+def _build(spec) -> dict:
+    probe = spec.factory(spec.params())
+    return {"probe": probe,
+            "envs": [spec.factory(spec.params(), capabilities=c)
+                     for c in range(probe.capability_space.n_combinations)]}
+
+
+def _env_checker(envs) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    for e in envs:
+        check_env(e, skip_render_check=True)
+
+
+def _same_spaces(envs) -> None:
+    for e in envs[1:]:
+        require(e.observation_space == envs[0].observation_space, "observation spaces differ")
+        require(e.action_space == envs[0].action_space, "action spaces differ")
+
+
+def _rollout(env, seed: int) -> list:
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = [np.asarray(obs).tolist()]
+    for _ in range(200):
+        obs, r, te, tr, _ = env.step(int(rng.integers(env.action_space.n)))
+        out.append((np.asarray(obs).tolist(), r, te, tr))
+        if te or tr:
+            obs, _ = env.reset()
+            out.append(np.asarray(obs).tolist())
+    return out
+
+
+def _determinism(spec, envs, seed: int) -> None:
+    with no_global_random(f"task {spec.name!r}",
+                          "the task's own generator, self._rng (see Task._begin_episode)"):
+        for c, e in enumerate(envs):
+            f = spec.factory(spec.params(), capabilities=c)
+            require(_rollout(e, seed) == _rollout(f, seed),
+                    f"combination {c}: same seed, other rollout")
+
+
+def _round_trip(spec, env, seed: int) -> None:
+    check_pickles(spec)
+    env.reset(seed=seed)
+    clone = pickle.loads(pickle.dumps(env))  # our own bytes, just made: no foreign file
+    rng = np.random.default_rng(seed)
+    for _ in range(100):
+        a = int(rng.integers(env.action_space.n))
+        x, y = env.step(a), clone.step(a)
+        require(np.array_equal(x[0], y[0]) and x[1:4] == y[1:4], "pickled copy diverges")
+        if x[2] or x[3]:
+            env.reset(), clone.reset()
+
+
+def _fast_path(env, a_rng, seed: int) -> None:
+    obs, info = env.reset(seed=seed)
+    require(env.discretize(obs) == info["state_index"], "discretize(reset obs) != state index")
+    _in_range(env, info["state_index"], "reset")
+    for _ in range(200):
+        a = int(a_rng.integers(env.action_space.n))
+        obs, r, te, tr, info = env.step(a)
+        require(env.discretize(obs) == info["state_index"], "discretize(obs) != state index")
+        _in_range(env, info["state_index"], f"step({a})")
+        if te or tr:
+            obs, info = env.reset()
+            require(env.discretize(obs) == info["state_index"],
+                    "discretize(reset obs) differs")
+
+
+def _long_run(env, a_rng, n_steps: int, seed: int) -> None:
+    total = 0.0
+    env.reset_index(seed=seed)
+    for _ in range(n_steps):
+        a = int(a_rng.integers(env.action_space.n))
+        s, r, te, tr = env.step_index(a)
+        require(np.isfinite(r), "non-finite reward")
+        _in_range(env, s, f"step_index({a})")
+        total += r
+        if te or tr:
+            env.reset_index()
+    require(np.isfinite(total), "the total reward of the random run is not finite")
 
 
 def _each_capability_matters(spec, space, seed: int) -> None:
