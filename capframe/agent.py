@@ -167,9 +167,10 @@ def rollout(task: Task, learner: Learner, episodes: int, *, explorer: Explorer |
     masked = observer is not None
     enabled = observer.enabled if masked else actions
     base = enabled if enabled is not None else everything
-    rand = explorer.rng.random if explorer is not None else _never
-    explore = explorer.action if explorer is not None else None
-    epsilon = explorer.epsilon if explorer is not None else _zero
+    explores = explorer is not None
+    rand = explorer.rng.random if explores else None
+    explore = explorer.action if explores else None
+    epsilon = explorer.epsilon if explores else _zero
     greedy, step, reset = learner.greedy_action, task.step_index, task.reset_index
     update = learner.update if learn else None
     observe = observer.observe if masked else None
@@ -182,7 +183,7 @@ def rollout(task: Task, learner: Learner, episodes: int, *, explorer: Explorer |
         g = 0.0
         while True:
             choices = enabled if available is None else available(base, s)
-            if rand() < eps:
+            if explores and rand() < eps:
                 explored = True
                 a = explore(s, choices, enabled)
             else:
@@ -205,10 +206,6 @@ def rollout(task: Task, learner: Learner, episodes: int, *, explorer: Explorer |
             s = s2
         returns.append(g)
     return Rollout(returns, steps, total)
-
-
-def _never() -> float:  # never below an epsilon: evaluation draws nothing
-    return 1.0
 
 
 def _zero(episode: int) -> float:
