@@ -48,22 +48,3 @@ def __getattr__(name):  # lazy: importing capframe loads no plugin
 
         return get_registry
     raise AttributeError(f"module 'capframe' has no attribute {name!r}")
-
-
-_GYMNASIUM_IDS = {
-    "capframe/Navigation-v0": "capframe_plugins.tasks.navigation:NavigationTask",
-    "capframe/Manipulation-v0": "capframe_plugins.tasks.manipulation:ManipulationTask",
-    "capframe/ScavengerHunt-v0": "capframe_plugins.tasks.scavenger_hunt:ScavengerHuntTask",
-}
-
-
-def _register_gymnasium_ids() -> None:
-    """Gymnasium ids of the built-in tasks (lazy string entry points: imports nothing)."""
-    import gymnasium
-
-    for env_id, entry_point in _GYMNASIUM_IDS.items():
-        if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=None)
-
-
-_register_gymnasium_ids()

@@ -258,14 +258,22 @@ def _call(caller, pm, providers, strict: bool, broken: list) -> list:
 def _register_gym_ids(registry: Registry) -> None:
     """Register the ``gym_id`` of every task not yet known to gymnasium (a third party's),
     so that ``gymnasium.make(gym_id, capabilities=..., **params)`` builds it."""
+    for spec in registry.all("task"):
+        register_gym_id(spec)
+
+
+def register_gym_id(spec: ComponentSpec) -> None:
+    """Register a task spec's ``gym_id`` with gymnasium unless gymnasium knows it: the
+    keyword parameters of ``gymnasium.make`` are validated like the task's config table.
+    A task module may call this at import, so that importing it is enough for
+    ``gymnasium.make``; discovery calls it for every task."""
     import functools
 
     import gymnasium
 
-    for spec in registry.all("task"):
-        if spec.gym_id and spec.gym_id not in gymnasium.registry:
-            gymnasium.register(id=spec.gym_id, entry_point=functools.partial(_make_task, spec),
-                               max_episode_steps=None)
+    if spec.gym_id and spec.gym_id not in gymnasium.registry:
+        gymnasium.register(id=spec.gym_id, entry_point=functools.partial(_make_task, spec),
+                           max_episode_steps=None)
 
 
 def _make_task(spec: ComponentSpec, capabilities=None, **params):

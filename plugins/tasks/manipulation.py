@@ -117,6 +117,7 @@ import numpy as np
 import capframe
 from capframe.interfaces import Task
 from capframe.interfaces.task import params_with_overrides
+from capframe.plugins import register_gym_id
 from capframe.registry import ComponentSpec
 from capframe.validators import positive, unit_interval
 
@@ -453,9 +454,14 @@ def _factory(params: ManipulationParams, capabilities=None) -> ManipulationTask:
     return ManipulationTask(capabilities=capabilities, params=params)
 
 
+SPEC = ComponentSpec(
+    name="manipulation", kind="task", factory=_factory, params=ManipulationParams,
+    gym_id="capframe/Manipulation-v0",
+    description="paper §VI-A: tidy a 3x3 board with a person (color, swap)")
+"""The component, with its gymnasium id (declared here only)."""
+register_gym_id(SPEC)  # gymnasium.make(SPEC.gym_id) works once this module is imported
+
+
 @capframe.hookimpl
 def capframe_register_tasks():
-    return [ComponentSpec(
-        name="manipulation", kind="task", factory=_factory, params=ManipulationParams,
-        gym_id="capframe/Manipulation-v0",
-        description="paper §VI-A: tidy a 3x3 board with a person (color, swap)")]
+    return [SPEC]

@@ -72,6 +72,7 @@ import numpy as np
 import capframe
 from capframe.interfaces import Task
 from capframe.interfaces.task import params_with_overrides
+from capframe.plugins import register_gym_id
 from capframe.registry import ComponentSpec
 from capframe.validators import non_negative, positive, unit_interval
 
@@ -394,9 +395,14 @@ def _factory(params: NavigationParams, capabilities=None) -> NavigationTask:
     return NavigationTask(capabilities=capabilities, params=params)
 
 
+SPEC = ComponentSpec(
+    name="navigation", kind="task", factory=_factory, params=NavigationParams,
+    gym_id="capframe/Navigation-v0",
+    description="paper §V-A: lead a person over a 7x6 map with two doors (fast, open)")
+"""The component, with its gymnasium id (declared here only)."""
+register_gym_id(SPEC)  # gymnasium.make(SPEC.gym_id) works once this module is imported
+
+
 @capframe.hookimpl
 def capframe_register_tasks():
-    return [ComponentSpec(
-        name="navigation", kind="task", factory=_factory, params=NavigationParams,
-        gym_id="capframe/Navigation-v0",
-        description="paper §V-A: lead a person over a 7x6 map with two doors (fast, open)")]
+    return [SPEC]

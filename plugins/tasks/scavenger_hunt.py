@@ -110,6 +110,7 @@ import numpy as np
 import capframe
 from capframe.interfaces import Task
 from capframe.interfaces.task import params_with_overrides
+from capframe.plugins import register_gym_id
 from capframe.registry import ComponentSpec
 from capframe.validators import non_negative, positive, unit_interval
 
@@ -395,10 +396,15 @@ def _factory(params: ScavengerHuntParams, capabilities=None) -> ScavengerHuntTas
     return ScavengerHuntTask(capabilities=capabilities, params=params)
 
 
+SPEC = ComponentSpec(
+    name="scavenger-hunt", kind="task", factory=_factory, params=ScavengerHuntParams,
+    gym_id="capframe/ScavengerHunt-v0",
+    description="paper §VI-A: search six rooms for four targets with a person "
+                "(fast, color, sight, sound)")
+"""The component, with its gymnasium id (declared here only)."""
+register_gym_id(SPEC)  # gymnasium.make(SPEC.gym_id) works once this module is imported
+
+
 @capframe.hookimpl
 def capframe_register_tasks():
-    return [ComponentSpec(
-        name="scavenger-hunt", kind="task", factory=_factory, params=ScavengerHuntParams,
-        gym_id="capframe/ScavengerHunt-v0",
-        description="paper §VI-A: search six rooms for four targets with a person "
-                    "(fast, color, sight, sound)")]
+    return [SPEC]

@@ -3,6 +3,7 @@ records, and the task cues that reach a source through ``batch.extras``."""
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import textwrap
@@ -200,7 +201,11 @@ def _nav_spec(cls):
     from capframe.registry import ComponentSpec
 
     return ComponentSpec(name="nav-variant", kind="task", params=NavigationParams,
-                         factory=lambda params, capabilities=None: cls(capabilities, params))
+                         factory=functools.partial(_make_nav, cls))  # the kit pickles it
+
+
+def _make_nav(cls, params, capabilities=None):
+    return cls(capabilities, params)
 
 
 def test_the_task_kit_checks_navigation_cues():

@@ -187,14 +187,35 @@ def test_a_deferred_conflict_stays_recorded_when_the_name_is_claimed_again():
 def test_every_builtin_gym_id_makes_its_task():
     import gymnasium as gym
 
-    from capframe import _GYMNASIUM_IDS
-
     reg = build_registry()
     builtin = {s.gym_id: s for s in reg.all("task") if s.provider.startswith("capframe ")}
-    assert set(builtin) == set(_GYMNASIUM_IDS)
+    assert set(builtin) == {"capframe/Navigation-v0", "capframe/Manipulation-v0",
+                            "capframe/ScavengerHunt-v0"}
     for gym_id, spec in builtin.items():
         env = gym.make(gym_id)
         assert type(env.unwrapped) is type(spec.factory(spec.params()))
+
+
+CORE_ALONE = """
+import sys, pkgutil, importlib
+import capframe
+for m in pkgutil.walk_packages(capframe.__path__, "capframe."):
+    importlib.import_module(m.name)
+import gymnasium
+leaked = sorted(n for n in sys.modules if n.startswith("capframe_plugins"))
+assert not leaked, leaked
+assert not any(i.startswith("capframe/") for i in gymnasium.registry), "ids at import"
+print("ok")
+"""
+
+
+def test_the_core_imports_no_plugin_and_registers_nothing_at_import():
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", CORE_ALONE], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
 
 
 def test_a_third_party_task_gets_its_gym_id_registered():
