@@ -58,10 +58,11 @@ def _index(value: Any, name: str, n: int) -> None:
         raise EvidenceError(f"observe: {name} {value!r} is out of range; valid: 0..{n - 1}")
 
 
-def _flag(value: Any, name: str) -> None:
-    if not isinstance(value, np.bool_):
-        raise EvidenceError(f"observe: {name} must be a bool (True or False), got "
-                            f"{_short(value)} ({type(value).__name__})")
+def _flags(**flags: Any) -> None:
+    for name, value in flags.items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise EvidenceError(f"observe: {name} must be a bool (True or False), got "
+                                f"{_short(value)} ({type(value).__name__})")
 
 
 def _real(value: Any) -> None:
@@ -233,13 +234,11 @@ class Session:
         ns = self.n_states
         if ns and (type(observation) is not int or not 0 <= observation < ns):
             _index(observation, "observation", ns)
-        if type(exploratory) is not bool:
-            _flag(exploratory, "exploratory")
-        if type(terminated) is not bool:
-            _flag(terminated, "terminated")
-        if type(truncated) is not bool:
-            _flag(truncated, "truncated")
-        if reward is not None and (type(reward) is not float or not -_INF < reward < _INF):
+        if type(exploratory) is not bool or type(terminated) is not bool or \
+                type(truncated) is not bool:
+            _flags(exploratory=exploratory, terminated=terminated, truncated=truncated)
+        # x - x is 0.0 for a finite float, NaN for NaN and the infinities
+        if reward is not None and (type(reward) is not float or reward - reward != 0.0):
             _real(reward)
         if ns and next_observation is not None and (type(next_observation) is not int or
                                                     not 0 <= next_observation < ns):
@@ -280,14 +279,14 @@ class Session:
     def _as_row(self, enabled) -> np.ndarray:
         """``enabled`` (action indices or a bool mask) as a new bool row, checked."""
         n = self.n_actions
-        if type(enabled) is list and all(type(a) is int for a in enabled):  # the usual case
-            if enabled and (min(enabled) < 0 or max(enabled) >= n):
-                bad = [a for a in enabled if not 0 <= a < n]
-                raise EvidenceError(f"observe: enabled holds action index {bad[0]!r}, out of "
-                                    f"range; valid: 0..{n - 1}")
-            row = np.zeros(n, dtype=bool)
-            row[enabled] = True
-            return row
+        if type(enabled) is list:  # the usual case: Python ints in range
+            for a in enabled:
+                if type(a) is not int or not 0 <= a < n:
+                    break
+            else:
+                row = np.zeros(n, dtype=bool)
+                row[enabled] = True
+                return row
         what = (f"observe: enabled must be a sequence of integer action indices in "
                 f"0..{n - 1} or a bool mask of length {n}")
         if isinstance(enabled, (str, bytes)) or not isinstance(enabled, (Sequence, np.ndarray)):
