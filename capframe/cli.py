@@ -7,14 +7,15 @@ from pathlib import Path
 
 import click
 
-from capframe.errors import CapframeError, ConfigError, UnknownComponentError
+from capframe.errors import CapframeError, ConfigError, PluginError, UnknownComponentError
 
 EXIT_USAGE = 2
 
 
 def _fail(exc: Exception) -> None:
     click.echo(f"error: {exc}", err=True)
-    sys.exit(EXIT_USAGE if isinstance(exc, (ConfigError, UnknownComponentError)) else 1)
+    usage = (ConfigError, UnknownComponentError, PluginError)
+    sys.exit(EXIT_USAGE if isinstance(exc, usage) else 1)
 
 
 def _interrupted(exc, what: str) -> None:
@@ -47,6 +48,10 @@ def plugins() -> None:
             click.echo(f"  {'':<14} from {spec.provider}")
     for provider, cause in reg.broken:
         click.echo(f"broken plugin: {provider}: {cause}", err=True)
+    from capframe.diagnostics import registration_problems
+
+    for problem in registration_problems():
+        click.echo(f"warning: {problem}", err=True)
     for kind, name in reg.conflicts:
         click.echo(f"conflict: {reg.conflict_message(kind, name)}", err=True)
 

@@ -22,7 +22,7 @@ from importlib import metadata
 
 import pluggy
 
-from capframe import hookspecs
+from capframe import diagnostics, hookspecs
 from capframe.errors import PluginError
 from capframe.registry import HOOK_FOR_KIND, ComponentSpec, Registry
 
@@ -109,8 +109,14 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
                 continue
             pm.register(module, name=f"{dist}:{ep.name}")
         except PLUGIN_FAILURES as exc:  # a broken plugin must not take the host down
+            shadow = diagnostics.shadowing_problem()
+            if shadow:  # not the plugin's fault: a folder named capframe hides capframe
+                raise PluginError(shadow) from exc
             _quarantine(provider, "failed to load", exc, strict, own, broken)
             continue
+        for problem in diagnostics.unmarked_hooks(
+                module, f" (entry point {ep.name} = {ep.value} of {dist} {version})"):
+            warnings.warn(problem, PluginLoadWarning, stacklevel=2)
         providers[id(module)] = provider
     if not found_own:  # running from a source tree that was not installed
         for mod in _source_tree_plugins():
@@ -206,6 +212,8 @@ def build_registry(extra_plugins=()) -> Registry:
                 registry.add(spec, on_conflict="raise" if strict else "defer")
     _collect_banks(pm, providers, registry, strict, broken)
     _register_gym_ids(registry)
+    for problem in diagnostics.misspelled_groups():
+        warnings.warn(problem, PluginLoadWarning, stacklevel=2)
     for kind, name in registry.conflicts:
         warnings.warn(registry.conflict_message(kind, name) + "; runs that use it will fail",
                       PluginConflictWarning, stacklevel=2)

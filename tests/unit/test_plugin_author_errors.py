@@ -248,7 +248,9 @@ BELL_MODULE = """
 def test_a_forgotten_hookimpl_is_named_when_the_name_is_not_found(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
     module = _install(tmp_path, monkeypatch, "capframe", BELL_MODULE)
-    result = cli(monkeypatch, plugins.build_registry(), "check", "task", "bell")
+    with pytest.warns(plugins.PluginLoadWarning, match="has no @capframe.hookimpl"):  # at discovery
+        registry = plugins.build_registry()
+    result = cli(monkeypatch, registry, "check", "task", "bell")
     assert_usage_error(result, f"{module}.capframe_register_tasks",
                        "@capframe.hookimpl")
 
@@ -257,7 +259,9 @@ def test_a_misspelled_entry_point_group_is_named_when_the_name_is_not_found(tmp_
                                                                             monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT))
     _install(tmp_path, monkeypatch, "capfame", BELL_MODULE)
-    result = cli(monkeypatch, plugins.build_registry(), "check", "task", "bell")
+    with pytest.warns(plugins.PluginLoadWarning, match="group 'capfame'"):  # at discovery
+        registry = plugins.build_registry()
+    result = cli(monkeypatch, registry, "check", "task", "bell")
     assert_usage_error(result, "'capfame'", "author-dist", "'capframe'")
 
 
