@@ -11,6 +11,9 @@ A command is a line (joined over trailing backslashes) of a ``sh``/``bash``/``co
   the bank check at the end of pre-training plays 2 greedy episodes instead of 100;
 * or listed in ``ELSEWHERE`` with the test that runs it (which must exist), and why not here.
 
+Commands with a DQN learner take minutes even at that size; they run, page by page in the
+same way, under ``pytest -m slow`` (``test_the_dqn_commands_of_each_page_run``).
+
 A command in no list fails the test: add it to ``ELSEWHERE`` with its test, or make sure it
 runs here. Relative links in README.md and docs/**/*.md must point to existing files, and no
 page may point at ``DESIGN.md`` or ``../shared``.
@@ -124,7 +127,8 @@ def _runnable(command: str) -> bool:
 # --- executing them ----------------------------------------------------------------------
 
 def _shrink(src: Path, dst: Path) -> None:
-    """A copy of a config with one trial, a few episodes and a short pre-training."""
+    """A copy of a config with one trial, a few episodes, a short pre-training and (DQN) a
+    gradient step every 16 environment steps."""
     section, out = "", []
     for line in src.read_text().splitlines():
         s = line.strip()
@@ -133,7 +137,8 @@ def _shrink(src: Path, dst: Path) -> None:
         key = s.split("=")[0].strip() if "=" in s and not s.startswith("#") else ""
         new = {("experiment", "trials"): TRIALS, ("experiment", "episodes"): EPISODES,
                ("experiment", "early_episodes"): EARLY,
-               ("pretrain", "episodes"): PRETRAIN}.get((section, key))
+               ("pretrain", "episodes"): PRETRAIN,
+               ("learner", "train_freq"): 16}.get((section, key))  # DQN: fewer gradient steps
         out.append(f"{key} = {new}" if new is not None else line)
     dst.write_text("\n".join(out) + "\n")
 
@@ -201,12 +206,31 @@ def _execute(command: str, work: Path, monkeypatch) -> None:
         assert e.code in (None, 0), f"{command}: exit {e.code}"
 
 
+def _uses_dqn(command: str) -> bool:
+    """A DQN learner (or a DQN run's output): minutes here even at the reduced size, so
+    these run with ``pytest -m slow`` (``test_the_dqn_commands_of_each_page_run``)."""
+    return any(s in command for s in ("navigation-dqn", "learner.name=dqn", "runs/dqn/",
+                                      "rep-conditioned"))
+
+
 PAGES_WITH_COMMANDS = sorted({p for p, _, c in doc_commands() if _runnable(c)
                               and c not in ELSEWHERE_NORM})
 
 
 @pytest.mark.parametrize("page", PAGES_WITH_COMMANDS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_the_commands_of_each_page_run(page, tmp_path, monkeypatch):
+    _run_page(page, tmp_path, monkeypatch, with_dqn=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", sorted({p for p, _, c in doc_commands() if _runnable(c)
+                                         and c not in ELSEWHERE_NORM and _uses_dqn(c)}),
+                         ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_dqn_commands_of_each_page_run(page, tmp_path, monkeypatch):
+    _run_page(page, tmp_path, monkeypatch, with_dqn=True)
+
+
+def _run_page(page, tmp_path, monkeypatch, with_dqn):
     work = tmp_path / "work"
     (work / "configs").mkdir(parents=True)
     for cfg in (ROOT / "configs").glob("*.toml"):
@@ -216,7 +240,8 @@ def test_the_commands_of_each_page_run(page, tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "path", [str(ROOT / "experiments"), *sys.path])
     _fewer_bank_check_episodes(monkeypatch)
     for p, line, command in doc_commands():
-        if p == page and _runnable(command) and command not in ELSEWHERE_NORM:
+        if (p == page and _runnable(command) and command not in ELSEWHERE_NORM
+                and (with_dqn or not _uses_dqn(command))):
             start = time.perf_counter()
             _execute(command, work, monkeypatch)
             print(f"{time.perf_counter() - start:6.1f} s  {command}")  # shown with -s
