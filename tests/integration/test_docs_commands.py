@@ -137,7 +137,7 @@ def _shrink(src: Path, dst: Path) -> None:
         key = s.split("=")[0].strip() if "=" in s and not s.startswith("#") else ""
         new = {("experiment", "trials"): TRIALS, ("experiment", "episodes"): EPISODES,
                ("experiment", "early_episodes"): EARLY,
-               ("pretrain", "episodes"): PRETRAIN,
+               ("pretrain", "episodes"): PRETRAIN, ("pretrain", "random_episodes"): 4 * PRETRAIN,
                ("learner", "train_freq"): 16}.get((section, key))  # DQN: fewer gradient steps
         out.append(f"{key} = {new}" if new is not None else line)
     dst.write_text("\n".join(out) + "\n")
