@@ -27,8 +27,9 @@ from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
 from capframe.errors import ConfigError
 from capframe.outcomes import OutcomeCounts, RecordingTask
-from capframe.rundir import (CONTRIBUTIONS_HEADER, ESTIMATES_HEADER, RETURNS_HEADER,
-                             PartExpectation, RunDir, csv_bytes, read_part, write_part)
+from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
+                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, read_part,
+                             write_part)
 from capframe.session import Session
 from capframe.workers import map_jobs, stop_on_signals
 
@@ -386,7 +387,7 @@ def _policy_bank(cfg: ExperimentConfig, rd: RunDir, bank_path, resume: bool, wor
                  log) -> tuple[PolicyBank, Path]:
     """The bank given (``--bank``, ``pretrain.bank``), the one of the run being resumed, or
     a new one pre-trained and saved into the run folder."""
-    bank_file = Path(bank_path or cfg.pretrain.bank or rd.out / "bank.npz")
+    bank_file = Path(bank_path or cfg.pretrain.bank or rd.out / DEFAULT_BANK)
     if bank_path or cfg.pretrain.bank or (resume and bank_file.exists()):
         bank = load_bank(cfg, bank_file)
         log(f"loaded policy bank {bank_file}")

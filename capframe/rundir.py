@@ -42,6 +42,8 @@ CONTRIBUTIONS_HEADER = ("agent", "trial", "combination", "step", "source", "capa
                         "before", "alone", "after")
 HEADERS = {"returns": RETURNS_HEADER, "estimates": ESTIMATES_HEADER,
            "contributions": CONTRIBUTIONS_HEADER}
+DEFAULT_BANK = "bank.npz"
+"""The bank a run pre-trains into its folder (unless ``--bank`` or ``pretrain.bank``)."""
 MIN_FREE_BYTES = 16 << 20
 """Free space ``--out`` must have beyond a run's estimated output."""
 
@@ -80,9 +82,9 @@ class RunDir:
         holding it is named by pid."""
         import fcntl
 
-        if self.out.exists() and not self.out.is_dir():
-            raise ConfigError(f"--out {self.out}: exists and is not a directory")
         try:
+            if self.out.exists() and not self.out.is_dir():
+                raise ConfigError(f"--out {self.out}: exists and is not a directory")
             self.out.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError as exc:
@@ -127,11 +129,13 @@ class RunDir:
         own = {LOCK_NAME}
         if self.is_run():
             own |= set(RESULT_FILES) | {"parts"}
+        if _is_own_bank(self.out / DEFAULT_BANK):  # pre-training finished, the run did not
+            own |= {DEFAULT_BANK, DEFAULT_BANK + ".json"}
         found = []
         for entry in sorted(self.out.iterdir()):
             if entry.name in own or entry.resolve() in keep:
                 continue
-            if self.is_run() and (entry.name.startswith(".") and entry.name.endswith(".tmp")):
+            if entry.name.startswith(".") and entry.name.endswith(".tmp") and entry.is_file():
                 continue  # a temporary file of an interrupted write
             found.append(entry.name + ("/" if entry.is_dir() else ""))
         return found
@@ -323,6 +327,17 @@ def _int(text: str) -> int:
         raise _Reject(f"{text!r} is not an integer") from None
 
 
+def _is_own_bank(path: Path) -> bool:
+    """A bank with a capframe manifest (what a run killed after pre-training leaves)."""
+    from capframe.checkpoint import FORMAT, manifest_path
+
+    try:
+        manifest = json.loads(manifest_path(path).read_bytes())
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("format") == FORMAT and path.is_file()
+
+
 def _os_reason(exc: OSError) -> str:
     if exc.errno == errno.ENAMETOOLONG:
         return "the path is too long"
@@ -348,10 +363,10 @@ def check_writable(path: str | Path) -> None:
     """Refuse, before any work, a file path that cannot be written (a parent that is a
     file, no permission, a name too long, a full disk)."""
     path = Path(path)
-    if path.exists() and not path.is_file():
-        raise ConfigError(f"{path}: exists and is not a regular file")
     probe = path.with_name(f".{path.name}.capframe-probe-{os.getpid()}")
     try:
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"{path}: exists and is not a regular file")
         path.parent.mkdir(parents=True, exist_ok=True)
         probe.write_bytes(b"capframe checks that this folder is writable\n")
         probe.unlink()

@@ -337,3 +337,17 @@ def test_a_run_too_large_for_the_machine_is_refused_before_pretraining(whole, tm
     _refused(result, "too large", "--allow-large", "agent-episodes")
     assert time.perf_counter() - t0 < 30
     assert not (tmp_path / "o" / "bank.npz").exists()
+
+
+def test_a_run_killed_after_pretraining_can_start_again_without_force(whole, tmp_path):
+    """What a run killed between saving its bank and starting leaves (its bank, the lock,
+    a temporary file) is capframe's own: the same command starts again."""
+    out = tmp_path / "again"
+    out.mkdir()
+    for name in ("bank.npz", "bank.npz.json"):
+        shutil.copy(whole[1] / name, out / name)
+    (out / ".capframe.lock").write_text("12345\n")
+    (out / ".returns.csv.abc.tmp").write_text("half")
+    run(whole[0], out)
+    assert (out / "returns.csv").read_bytes() == (whole[1] / "returns.csv").read_bytes()
+    assert not (out / ".returns.csv.abc.tmp").exists()
