@@ -13,6 +13,7 @@ capabilities have a marginal below the threshold ``d``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,9 +41,6 @@ def _reads(source: EvidenceSource) -> frozenset[str]:
     return declared
 
 
-_INF = float("inf")
-
-
 def _short(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[:limit] + "..."
@@ -66,9 +64,14 @@ def _flags(**flags: Any) -> None:
 
 
 def _real(value: Any) -> None:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
-                                                                    np.floating)) \
-            or not -_INF < value < _INF:
+    ok = not isinstance(value, (bool, np.bool_)) and \
+        isinstance(value, (int, float, np.integer, np.floating))
+    if ok:
+        try:
+            ok = math.isfinite(float(value))
+        except OverflowError:  # an int beyond the float range
+            ok = False
+    if not ok:
         raise EvidenceError(f"observe: reward must be a finite real number, got "
                             f"{_short(value)} ({type(value).__name__})")
 

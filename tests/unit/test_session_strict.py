@@ -179,7 +179,7 @@ def test_valid_enabled_forms_give_the_same_batch():
 # -- outcomes -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("reward", [float("nan"), float("inf"), -float("inf"), "1", 1j, [1.0],
-                                    True])
+                                    True, 10**400, np.float32("nan")])
 def test_a_reward_that_is_not_a_finite_number_is_refused(reward):
     _, s = _nav()
     with pytest.raises(EvidenceError) as exc:
@@ -334,3 +334,11 @@ def test_the_recommended_estimator_grows_only_by_new_outcomes():
     growth = _blocks_growth(lambda n: soak.drive(task, learner, session, n, rng, False),
                             20_000)
     assert growth <= 8 * (entries() - e0) + 50, (growth, entries() - e0)
+
+
+@pytest.mark.parametrize("n_states", [-1, True, 2.5, "504"])
+def test_a_bad_n_states_is_a_config_error(n_states):
+    from capframe.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="n_states"):
+        Session(SPACE, REQ, JointCapabilityModel(SPACE), [], n_states=n_states)
