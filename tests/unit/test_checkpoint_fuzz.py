@@ -261,23 +261,13 @@ def _mutated_manifest(draw, manifest: dict) -> dict:
 @FUZZ
 @given(data=st.data())
 def test_a_mutated_manifest_is_refused_or_gives_exactly_the_saved_arrays(suffix, data):
+    """The manifest's JSON tree edited, or its bytes truncated, flipped or replaced."""
     original, manifest, arrays = BASES[suffix]
-    edited = data.draw(_mutated_manifest(json.loads(manifest)), label="manifest")
-    text = json.dumps(edited).encode()
-    with _Files(suffix, original, text) as path:
-        try:
-            bank = _load_bank(path)
-        except CheckpointError:
-            return
-        _assert_original(bank, arrays)
-
-
-@pytest.mark.parametrize("suffix", SUFFIXES)
-@FUZZ
-@given(data=st.data())
-def test_manifest_bytes_truncated_or_flipped_are_refused_or_harmless(suffix, data):
-    original, manifest, arrays = BASES[suffix]
-    changed = data.draw(_mutated(manifest), label="manifest bytes")
+    if data.draw(st.booleans(), label="edit the JSON tree"):
+        changed = json.dumps(data.draw(_mutated_manifest(json.loads(manifest)),
+                                       label="manifest")).encode()
+    else:
+        changed = data.draw(_mutated(manifest), label="manifest bytes")
     with _Files(suffix, original, changed) as path:
         try:
             bank = _load_bank(path)
