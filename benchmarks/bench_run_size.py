@@ -1,6 +1,6 @@
-"""What one agent-episode of a run costs in memory and on disk: the figures behind the size
-check that ``capframe run`` makes before it starts (``MEMORY_BYTES_PER_AGENT_EPISODE`` and
-``DISK_BYTES_PER_AGENT_EPISODE`` in capframe/experiment.py, which must stay above them).
+"""What a run's results cost in memory and on disk, against the upper estimates of the size
+check that ``capframe run`` makes before it starts (capframe/sizing.py): the estimate must
+stay above the measurement (ratio >= 1).
 
 Two runs of the same config at two sizes, each in a fresh process with one worker; the
 peak resident memory (``ru_maxrss``) and the bytes written are differenced, so the
@@ -22,12 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = """
 import resource, sys, json
 from capframe.config import load_config
-from capframe.experiment import run_experiment, run_size, combinations, make_task
+from capframe.experiment import run_experiment, combinations, make_task
+from capframe.sizing import run_size
 cfg = load_config(sys.argv[1], overrides={"experiment.trials": int(sys.argv[3]),
                                           "experiment.workers": 1})
 run_experiment(cfg, sys.argv[2], plots=False, log=lambda m: None)
-size = run_size(cfg, len(combinations(cfg, make_task(cfg).capability_space)))
-print(json.dumps({"agent_episodes": size.agent_episodes,
+space = make_task(cfg).capability_space
+size = run_size(cfg, len(combinations(cfg, space)), space.k)
+print(json.dumps({"agent_episodes": size.agent_episodes, "cells": size.estimate_cells,
+                  "estimated_memory": size.memory_bytes, "estimated_disk": size.disk_bytes,
                   "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 """
 
@@ -43,23 +46,21 @@ def measure(config: str, trials: int) -> dict:
 
 
 def main() -> None:
-    from capframe.experiment import DISK_BYTES_PER_AGENT_EPISODE, MEMORY_BYTES_PER_AGENT_EPISODE
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs/navigation-quick.toml"))
     ap.add_argument("--trials", nargs=2, type=int, default=(2, 10))
     args = ap.parse_args()
     small, big = (measure(args.config, t) for t in args.trials)
-    n = big["agent_episodes"] - small["agent_episodes"]
-    mem = (big["maxrss"] - small["maxrss"]) / n
-    disk = (big["disk"] - small["disk"]) / n
+    measured_mem = big["maxrss"] - small["maxrss"]
+    measured_disk = big["disk"] - small["disk"]
+    est_mem = big["estimated_memory"] - small["estimated_memory"]
+    est_disk = big["estimated_disk"] - small["estimated_disk"]
     print(f"{args.config}: trials {args.trials[0]} -> {args.trials[1]}, "
           f"{small['agent_episodes']} -> {big['agent_episodes']} agent-episodes")
-    print(f"memory per agent-episode: {mem:,.0f} B (estimate used: "
-          f"{MEMORY_BYTES_PER_AGENT_EPISODE} B, {MEMORY_BYTES_PER_AGENT_EPISODE / max(mem, 1):.1f}x)")
-    print(f"disk per agent-episode:   {disk:,.0f} B (estimate used: "
-          f"{DISK_BYTES_PER_AGENT_EPISODE} B, {DISK_BYTES_PER_AGENT_EPISODE / max(disk, 1):.1f}x)")
-
+    print(f"memory of the difference: measured {measured_mem / 2**20:,.1f} MiB, estimated "
+          f"{est_mem / 2**20:,.1f} MiB ({est_mem / max(measured_mem, 1):.1f}x)")
+    print(f"disk of the difference:   measured {measured_disk / 2**20:,.1f} MiB, estimated "
+          f"{est_disk / 2**20:,.1f} MiB ({est_disk / max(measured_disk, 1):.1f}x)")
 
 if __name__ == "__main__":
     main()

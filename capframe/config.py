@@ -100,8 +100,6 @@ CHANGE_KEYS = ("episode", "lose", "gain")
 def _person(data: Any, task: "Component | None", experiment, problems: list[str]) -> Person:
     """Validate ``[person]``: ``task`` (a table of the task's parameters) and ``changes``
     (an array of ``{episode, lose, gain}`` tables)."""
-    from capframe.interfaces.task import params_with_overrides
-
     if data is None:
         return Person()
     if not isinstance(data, Mapping):
@@ -110,65 +108,78 @@ def _person(data: Any, task: "Component | None", experiment, problems: list[str]
     for key in data:
         if key not in PERSON_KEYS:
             problems.append(f"person.{key}: unknown key; valid: {', '.join(PERSON_KEYS)}")
-    task_params = None
-    overrides = data.get("task", {})
-    if not isinstance(overrides, Mapping):
-        problems.append(f"person.task: expected a table of the task's parameters, got "
-                        f"{type(overrides).__name__}")
-    elif overrides and task is not None:
-        try:
-            task_params = params_with_overrides(type(task.params), task.params,
-                                                dict(overrides), "person.task")
-        except ConfigError as exc:
-            problems.extend(exc.problems)
-    changes = []
+    task_params = _person_task(data.get("task", {}), task, problems)
     raw = data.get("changes", [])
     names = task.spec.factory(task.params).capability_names if task is not None else ()
     if not isinstance(raw, list):
         problems.append("person.changes: expected an array of tables "
                         "([[person.changes]] episode = ..., lose = [...], gain = [...])")
         raw = []
-    for i, ch in enumerate(raw):
-        where = f"person.changes[{i}]"
-        if not isinstance(ch, Mapping):
-            problems.append(f"{where}: expected a table, got {type(ch).__name__}")
-            continue
-        bad = [k for k in ch if k not in CHANGE_KEYS]
-        if bad:
-            problems.append(f"{where}: unknown key(s) {bad}; valid: {', '.join(CHANGE_KEYS)}")
-        ep = ch.get("episode")
-        if not isinstance(ep, int) or isinstance(ep, bool) or ep < 0:
-            problems.append(f"{where}.episode: expected a non-negative integer (the online "
-                            f"episode from which the change holds), got {ep!r}")
-            ep = 0
-        elif experiment is not None and ep >= experiment.episodes:
-            problems.append(f"{where}.episode: {ep} is not below experiment.episodes = "
-                            f"{experiment.episodes}, so the change would never happen")
-        lists = {}
-        for key in ("lose", "gain"):
-            v = ch.get(key, [])
-            if isinstance(v, str):
-                v = [v]
-            if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
-                problems.append(f"{where}.{key}: expected a list of capability names, got "
-                                f"{v!r}")
-                v = []
-            unknown = [n for n in v if names and n not in names]
-            if unknown:
-                problems.append(f"{where}.{key}: unknown capabilit{'y' if len(unknown) == 1 else 'ies'} "
-                                f"{unknown}; valid: {', '.join(names)}")
-                v = [n for n in v if n not in unknown]
-            lists[key] = tuple(v)
-        if not lists["lose"] and not lists["gain"]:
-            problems.append(f"{where}: changes nothing; give lose = [...] and/or gain = [...]")
-        both = set(lists["lose"]) & set(lists["gain"])
-        if both:
-            problems.append(f"{where}: {sorted(both)} both lost and gained")
-        changes.append(PersonChange(ep, lists["lose"], lists["gain"]))
+    changes = [c for i, ch in enumerate(raw)
+               if (c := _person_change(ch, f"person.changes[{i}]", names, experiment,
+                                       problems)) is not None]
     episodes = [c.episode for c in changes]
     if len(set(episodes)) != len(episodes):
         problems.append("person.changes: two changes at the same episode; merge them")
     return Person(task_params, tuple(sorted(changes, key=lambda c: c.episode)))
+
+
+def _person_task(overrides: Any, task: "Component | None", problems: list[str]):
+    """``[person.task]``: the task's parameters with these overrides, or None."""
+    from capframe.interfaces.task import params_with_overrides
+
+    if not isinstance(overrides, Mapping):
+        problems.append(f"person.task: expected a table of the task's parameters, got "
+                        f"{type(overrides).__name__}")
+        return None
+    if not overrides or task is None:
+        return None
+    try:
+        return params_with_overrides(type(task.params), task.params, dict(overrides),
+                                     "person.task")
+    except ConfigError as exc:
+        problems.extend(exc.problems)
+        return None
+
+
+def _person_change(ch: Any, where: str, names, experiment, problems: list[str]
+                   ) -> "PersonChange | None":
+    """One ``[[person.changes]]`` table."""
+    if not isinstance(ch, Mapping):
+        problems.append(f"{where}: expected a table, got {type(ch).__name__}")
+        return None
+    bad = [k for k in ch if k not in CHANGE_KEYS]
+    if bad:
+        problems.append(f"{where}: unknown key(s) {bad}; valid: {', '.join(CHANGE_KEYS)}")
+    ep = ch.get("episode")
+    if not isinstance(ep, int) or isinstance(ep, bool) or ep < 0:
+        problems.append(f"{where}.episode: expected a non-negative integer (the online "
+                        f"episode from which the change holds), got {ep!r}")
+        ep = 0
+    elif experiment is not None and ep >= experiment.episodes:
+        problems.append(f"{where}.episode: {ep} is not below experiment.episodes = "
+                        f"{experiment.episodes}, so the change would never happen")
+    lists = {key: _capability_list(ch.get(key, []), f"{where}.{key}", names, problems)
+             for key in ("lose", "gain")}
+    if not lists["lose"] and not lists["gain"]:
+        problems.append(f"{where}: changes nothing; give lose = [...] and/or gain = [...]")
+    both = set(lists["lose"]) & set(lists["gain"])
+    if both:
+        problems.append(f"{where}: {sorted(both)} both lost and gained")
+    return PersonChange(ep, lists["lose"], lists["gain"])
+
+
+def _capability_list(v: Any, where: str, names, problems: list[str]) -> tuple[str, ...]:
+    if isinstance(v, str):
+        v = [v]
+    if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+        problems.append(f"{where}: expected a list of capability names, got {v!r}")
+        return ()
+    unknown = [n for n in v if names and n not in names]
+    if unknown:
+        problems.append(f"{where}: unknown capabilit{'y' if len(unknown) == 1 else 'ies'} "
+                        f"{unknown}; valid: {', '.join(names)}")
+    return tuple(n for n in v if n not in unknown)
 
 
 @attrs.frozen
@@ -283,15 +294,7 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
         from capframe.plugins import get_registry
 
         registry = get_registry()
-    problems: list[str] = []
-    for key in data:
-        if key not in TOP_KEYS:
-            import difflib
-
-            close = difflib.get_close_matches(key, TOP_KEYS, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            problems.append(f"{key}: unknown key; valid top-level keys: {', '.join(TOP_KEYS)}"
-                            f"{hint}")
+    problems: list[str] = _top_level_problems(data)
     seed = data.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         problems.append(f"seed: expected a non-negative integer, got {seed!r}")
@@ -305,41 +308,10 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
         learner = attrs.evolve(learner, bank=registry.banks.get(learner.name))
     model = _component(registry, "capability-model", data.get("capability_model"),
                        "capability_model", "joint", problems)
-    ev_tables = data.get("evidence", recommended_evidence())
-    evidence = []
-    if not isinstance(ev_tables, list):
-        problems.append("evidence: expected an array of tables ([[evidence]] name = ...)")
-        ev_tables = []
-    for i, t in enumerate(ev_tables):
-        t, enabled, weight = _fusion_controls(t, f"evidence[{i}]", problems)
-        c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
-        if c is not None:
-            clash = [f.name for f in attrs.fields(c.spec.params) if f.name in FUSION_KEYS]
-            if clash:
-                problems.append(
-                    f"evidence[{i}].name: evidence source {c.name!r} ({c.spec.provider}) "
-                    f"declares parameter(s) {clash}, which every [[evidence]] table reserves "
-                    f"for the fusion controls ({', '.join(FUSION_KEYS)}); rename them")
-                continue
-            evidence.append(attrs.evolve(c, enabled=enabled, weight=weight))
-    if experiment is not None and not evidence and not ev_tables and \
-            any(a != "rl" for a in experiment.agents):
-        problems.append("evidence: empty, so the rlc agents would never update their estimate; "
-                        "add [[evidence]] name = \"policy\" or run only agent \"rl\"")
-    elif experiment is not None and evidence and not any(c.enabled for c in evidence) and \
-            any(a != "rl" for a in experiment.agents):
-        problems.append("evidence: every source has enabled = false, so the rlc agents would "
-                        "never update their estimate; enable one or run only agent \"rl\"")
+    evidence = _evidence(registry, data.get("evidence", recommended_evidence()), experiment,
+                         problems)
     if task is not None and experiment is not None:
-        space_names = task.spec.factory(task.params).capability_space
-        for field in ("combinations", "plot_combinations"):
-            for c in getattr(experiment, field):
-                try:
-                    space_names.combination_index(c)
-                except ConfigError:
-                    problems.append(
-                        f"experiment.{field}: unknown combination {c!r}; valid: "
-                        f"{', '.join(space_names.combination_names)}")
+        problems.extend(_combination_problems(task, experiment))
     person = _person(data.get("person"), task, experiment, problems)
     if task is not None:
         problems.extend(_evidence_problems(evidence, task, learner))
@@ -349,6 +321,62 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
                             task=task, learner=learner, capability_model=model,
                             evidence=tuple(evidence), person=person, source=source,
                             raw=dict(data))
+
+
+def _top_level_problems(data: Mapping[str, Any]) -> list[str]:
+    import difflib
+
+    problems = []
+    for key in data:
+        if key not in TOP_KEYS:
+            close = difflib.get_close_matches(key, TOP_KEYS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            problems.append(f"{key}: unknown key; valid top-level keys: {', '.join(TOP_KEYS)}"
+                            f"{hint}")
+    return problems
+
+
+def _evidence(registry: Registry, ev_tables: Any, experiment, problems: list[str]
+              ) -> list[Component]:
+    """The ``[[evidence]]`` array: each source with its fusion controls."""
+    evidence = []
+    if not isinstance(ev_tables, list):
+        problems.append("evidence: expected an array of tables ([[evidence]] name = ...)")
+        ev_tables = []
+    for i, t in enumerate(ev_tables):
+        t, enabled, weight = _fusion_controls(t, f"evidence[{i}]", problems)
+        c = _component(registry, "evidence", t, f"evidence[{i}]", None, problems)
+        if c is None:
+            continue
+        clash = [f.name for f in attrs.fields(c.spec.params) if f.name in FUSION_KEYS]
+        if clash:
+            problems.append(
+                f"evidence[{i}].name: evidence source {c.name!r} ({c.spec.provider}) "
+                f"declares parameter(s) {clash}, which every [[evidence]] table reserves "
+                f"for the fusion controls ({', '.join(FUSION_KEYS)}); rename them")
+            continue
+        evidence.append(attrs.evolve(c, enabled=enabled, weight=weight))
+    estimating = experiment is not None and any(a != "rl" for a in experiment.agents)
+    if estimating and not evidence and not ev_tables:
+        problems.append("evidence: empty, so the rlc agents would never update their estimate; "
+                        "add [[evidence]] name = \"policy\" or run only agent \"rl\"")
+    elif estimating and evidence and not any(c.enabled for c in evidence):
+        problems.append("evidence: every source has enabled = false, so the rlc agents would "
+                        "never update their estimate; enable one or run only agent \"rl\"")
+    return evidence
+
+
+def _combination_problems(task: Component, experiment: ExperimentParams) -> list[str]:
+    space = task.spec.factory(task.params).capability_space
+    problems = []
+    for field in ("combinations", "plot_combinations"):
+        for c in getattr(experiment, field):
+            try:
+                space.combination_index(c)
+            except ConfigError:
+                problems.append(f"experiment.{field}: unknown combination {c!r}; valid: "
+                                f"{', '.join(space.combination_names)}")
+    return problems
 
 
 def effective_config(cfg: ExperimentConfig) -> dict[str, Any]:

@@ -25,12 +25,12 @@ from capframe.agent import AGENTS, pretrain_policy, run_online
 from capframe.bank import PolicyBank
 from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
-from capframe.errors import ConfigError
 from capframe.outcomes import OutcomeCounts, RecordingTask
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
                              RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, read_part,
                              write_part)
 from capframe.session import Session
+from capframe.sizing import check_size, run_size
 from capframe.workers import map_jobs, stop_on_signals
 
 
@@ -270,63 +270,6 @@ def config_digest(cfg: ExperimentConfig) -> str:
 # ------------------------------------------------------------------------------------------
 
 
-@attrs.frozen
-class RunSize:
-    """What a run will make, known before it starts."""
-
-    jobs: int
-    agent_episodes: int
-
-    @property
-    def memory_bytes(self) -> int:
-        return self.agent_episodes * MEMORY_BYTES_PER_AGENT_EPISODE
-
-    @property
-    def disk_bytes(self) -> int:
-        return self.agent_episodes * DISK_BYTES_PER_AGENT_EPISODE
-
-    def describe(self) -> str:
-        return (f"{self.jobs} jobs, {self.agent_episodes} agent-episodes: about "
-                f"{_mib(self.memory_bytes)} of memory and {_mib(self.disk_bytes)} on disk")
-
-
-MEMORY_BYTES_PER_AGENT_EPISODE = 2048
-"""Upper estimate of the merged results' memory per agent-episode (returns and estimates,
-as Python rows), from benchmarks/bench_run_size.py."""
-DISK_BYTES_PER_AGENT_EPISODE = 512
-"""Upper estimate of the CSVs per agent-episode, parts and merged files together."""
-MEMORY_SHARE_LIMIT = 0.5
-"""A run whose estimated memory exceeds this share of the machine's is refused unless
-``allow_large``."""
-
-
-def _mib(n: int) -> str:
-    return f"{n / 2**20:,.0f} MiB" if n < 2**40 else f"{n / 2**40:,.0f} TiB"
-
-
-def _physical_memory() -> int | None:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (AttributeError, ValueError, OSError):
-        return None
-
-
-def run_size(cfg: ExperimentConfig, n_combinations: int) -> RunSize:
-    jobs = cfg.experiment.trials * n_combinations
-    return RunSize(jobs, jobs * len(cfg.experiment.agents) * cfg.experiment.episodes)
-
-
-def check_size(size: RunSize, allow_large: bool) -> None:
-    """Refuse, before anything runs, a run too big for this machine's memory."""
-    memory = _physical_memory()
-    if allow_large or memory is None or size.memory_bytes <= MEMORY_SHARE_LIMIT * memory:
-        return
-    raise ConfigError(
-        f"this run is too large for this machine: {size.describe()}, and the machine has "
-        f"{_mib(memory)}; lower experiment.trials or experiment.episodes, or pass "
-        "--allow-large to run it anyway")
-
-
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = None,
                    resume: bool = False, bank_path: str | Path | None = None,
                    plots: bool = True, force: bool = False, allow_large: bool = False,
@@ -338,7 +281,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     workers = workers if workers is not None else cfg.experiment.workers
     workers = workers or os.cpu_count() or 1  # 0: one per CPU, everywhere
     space = make_task(cfg).capability_space
-    size = run_size(cfg, len(combinations(cfg, space)))
+    size = run_size(cfg, len(combinations(cfg, space)), space.k)
     check_size(size, allow_large)
     early, episodes = cfg.experiment.early_episodes, cfg.experiment.episodes
     if early >= episodes:

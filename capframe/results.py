@@ -90,39 +90,46 @@ def summarise(out: Path, cfg, space, returns: Returns | None = None,
     if estimates is None and (out / "estimates.csv").exists():
         estimates = read_estimates(out, space.names)
     for agent, runs in (estimates or {}).items():
-        correct = {"present": [], "absent": []}
-        per_cap = defaultdict(list)
-        steps_to_right = []
-        never = 0
-        for (trial, combo), seq in runs.items():
-            true = truth(combo)
-            steps = np.array([s for s, _ in seq])
-            marg = np.array([m for _, m in seq])  # (updates, k)
-            present = np.array([bool(true >> j & 1) for j in range(space.k)])
-            right = (marg >= d) == present[None, :]
-            for j, name in enumerate(space.names):
-                ok = bool(right[-1, j])
-                correct["present" if present[j] else "absent"].append(ok)
-                per_cap[f"{name}={int(present[j])}"].append(ok)
-            series = right.all(axis=1)
-            # first step from which the thresholded estimate stays right to the end
-            wrong = np.flatnonzero(~series)
-            if len(wrong) == 0:
-                steps_to_right.append(0)
-            elif wrong[-1] + 1 < len(series):
-                steps_to_right.append(int(steps[wrong[-1] + 1]))
-            else:
-                never += 1
-        summary["agents"].setdefault(agent, {})["estimates"] = {
-            "final_correct_present": float(np.mean(correct["present"])) if correct["present"] else None,
-            "final_correct_absent": float(np.mean(correct["absent"])) if correct["absent"] else None,
-            "final_correct_by_capability": {k: float(np.mean(v)) for k, v in sorted(per_cap.items())},
-            "runs_all_right_at_end": 1.0 - never / max(1, len(runs)),
-            "median_steps_until_right_for_good": float(np.median(steps_to_right)) if steps_to_right else None,
-            "by_combination": convergence({agent: runs}, space, d,
-                                          cfg.experiment.episodes, truth=truth)[agent],
-        }
+        summary["agents"].setdefault(agent, {})["estimates"] = _estimate_summary(
+            agent, runs, space, d, cfg.experiment.episodes, truth)
     return summary
+
+
+def _estimate_summary(agent: str, runs, space, d: float, episodes: int, truth) -> dict:
+    """One agent's estimates: right at the end per capability (present and absent), the
+    runs all right at the end, pairs until right for good, and per combination."""
+    correct = {"present": [], "absent": []}
+    per_cap = defaultdict(list)
+    steps_to_right = []
+    never = 0
+    for (trial, combo), seq in runs.items():
+        true = truth(combo)
+        steps = np.array([s for s, _ in seq])
+        marg = np.array([m for _, m in seq])  # (updates, k)
+        present = np.array([bool(true >> j & 1) for j in range(space.k)])
+        right = (marg >= d) == present[None, :]
+        for j, name in enumerate(space.names):
+            ok = bool(right[-1, j])
+            correct["present" if present[j] else "absent"].append(ok)
+            per_cap[f"{name}={int(present[j])}"].append(ok)
+        series = right.all(axis=1)
+        # first step from which the thresholded estimate stays right to the end
+        wrong = np.flatnonzero(~series)
+        if len(wrong) == 0:
+            steps_to_right.append(0)
+        elif wrong[-1] + 1 < len(series):
+            steps_to_right.append(int(steps[wrong[-1] + 1]))
+        else:
+            never += 1
+    return {
+        "final_correct_present": float(np.mean(correct["present"])) if correct["present"] else None,
+        "final_correct_absent": float(np.mean(correct["absent"])) if correct["absent"] else None,
+        "final_correct_by_capability": {k: float(np.mean(v)) for k, v in sorted(per_cap.items())},
+        "runs_all_right_at_end": 1.0 - never / max(1, len(runs)),
+        "median_steps_until_right_for_good": float(np.median(steps_to_right)) if steps_to_right else None,
+        "by_combination": convergence({agent: runs}, space, d, episodes,
+                                      truth=truth)[agent],
+    }
 
 
 def run_convergence(seq: list[tuple[int, tuple[float, ...]]], true: int, threshold: float
