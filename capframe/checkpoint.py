@@ -306,11 +306,21 @@ def _require_regular(path: Path, what: str, absent: str) -> None:
 
 
 def _read_bytes(path: Path) -> bytes:
+    """The bytes of a file :func:`_require_regular` accepted. Opened non-blocking and
+    checked again, so a FIFO put in its place meanwhile is refused, not waited on."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
-        with open(path, "rb") as f:
-            return f.read()
+        fd = os.open(path, flags)
     except OSError as exc:
         raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise CheckpointError(f"{path}: not a regular file (it was replaced while "
+                                  "loading)")
+        try:
+            return f.read()
+        except OSError as exc:
+            raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 def _read_manifest(mpath: Path) -> dict[str, Any]:
