@@ -79,19 +79,22 @@ def _load(config: str, overrides: tuple[str, ...]):
     return load_config(config, overrides=parse_overrides(overrides))
 
 
+SET_OPTION = click.option("--set", "overrides", multiple=True,
+                          help="Override a config key: a.b=value.")
+
+
 @main.command()
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
               help="Bank file to write (default: CONFIG-STEM.bank.npz in the current folder).")
 @click.option("--workers", type=click.IntRange(min=0), default=None,
               help="Worker processes (0: one per CPU).")
-@click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
+@SET_OPTION
 def pretrain(config: str, out: str | None, workers: int | None, overrides) -> None:
     """Pre-train the policy bank of CONFIG and save it (.npz + JSON manifest)."""
     import time
 
     from capframe.experiment import pretrain as do_pretrain
-
     from capframe.rundir import check_writable
     from capframe.workers import Interrupted, stop_on_signals
 
@@ -124,7 +127,7 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
               help="Write into an --out that holds files capframe did not write.")
 @click.option("--allow-large", is_flag=True,
               help="Run even when the estimated memory exceeds half of this machine's.")
-@click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
+@SET_OPTION
 def run(config, out, workers, resume, bank, no_plots, force, allow_large, overrides) -> None:
     """Run the experiment of CONFIG: trials x combinations x agents."""
     from capframe.experiment import run_experiment

@@ -44,11 +44,7 @@ def plot_returns(out: Path, early: int, title: str = "", data=None) -> Path:
         ax.set_ylabel(f"mean return (95% CI, n = {len(mat)})")
         ax.legend()
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(out) / "returns.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "returns.png")
 
 
 def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | None = None,
@@ -85,11 +81,7 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
             ax.set_ylabel("mean marginal")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(out) / "estimates.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "estimates.png")
 
 
 def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
@@ -153,8 +145,13 @@ def plot_convergence(out: Path, space, tables: dict) -> Path | None:
                  "at the end; label: their share)", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="x")
+    return _save(fig, out, "convergence.png")
+
+
+def _save(fig, out, name: str) -> Path:
+    plt = _plt()
     fig.tight_layout()
-    path = Path(out) / "convergence.png"
+    path = Path(out) / name
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

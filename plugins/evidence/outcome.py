@@ -412,13 +412,9 @@ def _simulated_person(context, combination: int):
     return task
 
 
-def _factory(params: OutcomeEvidenceParams) -> OutcomeEvidence:
-    return OutcomeEvidence(params)
-
-
 @capframe.hookimpl
 def capframe_register_evidence_sources():
-    return [ComponentSpec(name="outcome", kind="evidence", factory=_factory,
+    return [ComponentSpec(name="outcome", kind="evidence", factory=OutcomeEvidence,
                           params=OutcomeEvidenceParams,
                           description="what followed each action, against each combination's "
                                       "simulated person (pre-training counts or the task's "

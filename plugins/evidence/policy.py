@@ -289,12 +289,8 @@ class PolicyEvidence(EvidenceSource):
         return total
 
 
-def _factory(params: PolicyEvidenceParams) -> PolicyEvidence:
-    return PolicyEvidence(params)
-
-
 @capframe.hookimpl
 def capframe_register_evidence_sources():
-    return [ComponentSpec(name="policy", kind="evidence", factory=_factory,
+    return [ComponentSpec(name="policy", kind="evidence", factory=PolicyEvidence,
                           params=PolicyEvidenceParams,
                           description="paper Eq. 4: greedy actions scored by pre-trained policies")]

@@ -353,12 +353,8 @@ def calibrate(detector: Callable[[Any], Any], frames: Sequence, labels, *,
                         **{key: tuple(v) for key, v in fitted.items()})
 
 
-def _factory(params: VisionParams) -> VisionEvidence:
-    return VisionEvidence(params)
-
-
 @capframe.hookimpl
 def capframe_register_evidence_sources():
-    return [ComponentSpec(name="vision", kind="evidence", factory=_factory, params=VisionParams,
+    return [ComponentSpec(name="vision", kind="evidence", factory=VisionEvidence, params=VisionParams,
                           description="a detector's per-capability scores of the person, "
                                       "through a declared detector model")]
