@@ -247,7 +247,8 @@ class Probing:
     def __init__(self, rng: random.Random, session: Session, n_actions: int, probe: float,
                  probe_decay: int, valid_of):
         self.rand, self.session, self.valid_of = rng.random, session, valid_of
-        self.n_actions, self.probe, self.probe_decay, self.probes = n_actions, probe, probe_decay, 0
+        self.n_actions, self.probe, self.probe_decay = n_actions, probe, probe_decay
+        self.probes = 0
         self.cache: dict = {}
 
     def __call__(self, state, choices, enabled):
