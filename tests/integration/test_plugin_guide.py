@@ -168,6 +168,10 @@ def test_guide_run_config_lists_every_key_and_loads(guide_module):
     for section, (cls, loaded) in sections.items():
         fields = {f.name for f in attrs.fields(cls)}
         keys = set(comments[section]) - {"name"}
+        absent = {f.name for f in attrs.fields(cls) if f.default is None}  # TOML has no null
+        for name in absent - keys:
+            assert f"# {name} = " in block, f"[{section}] {name}: not shown (commented out)"
+        keys |= absent
         if section.startswith("evidence"):
             fields |= set(FUSION_KEYS)
         assert keys == fields, f"[{section}]: missing {fields - keys}, unknown {keys - fields}"
