@@ -44,20 +44,14 @@ class ChainTask(Task):
 
 
 def _train(learner, task, episodes: int, seed: int, epsilon: float = 1.0) -> None:
+    """Q-learning on ``task`` through the loop that pre-training uses."""
     import random
 
-    rng = random.Random(seed)
-    n = task.action_space.n
+    from capframe.agent import EpsilonGreedy, rollout
+
     task.reset_index(seed=seed)
-    for _ in range(episodes):
-        s = task.reset_index()
-        while True:
-            a = int(rng.random() * n) if rng.random() < epsilon else learner.greedy_action(s)
-            s2, r, te, tr = task.step_index(a)
-            learner.update(s, a, r, s2, te, tr)
-            if te or tr:
-                break
-            s = s2
+    rollout(task, learner, episodes, explorer=EpsilonGreedy(
+        random.Random(seed), lambda episode: epsilon, task.action_space.n))
 
 
 def check_learner(spec, episodes: int = 300, seed: int = 0) -> list[str]:
