@@ -31,7 +31,7 @@ from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADE
                              write_part)
 from capframe.session import Session
 from capframe.sizing import check_size, run_size
-from capframe.workers import map_jobs, stop_on_signals
+from capframe.workers import map_jobs, stop_on_signals, uninterrupted
 
 
 # ------------------------------------------------------------------------------------------
@@ -251,7 +251,8 @@ def _trial_job(args):
         contribution_rows = [(agent, trial, cname, *r) for agent, rs in contributions.items()
                              for r in rs]
         tables["contributions"] = contribution_rows
-    write_part(part, {**_WORKER["ident"], "trial": trial, "combination": combo}, tables)
+    with uninterrupted():  # a stop waits the milliseconds until the part is whole
+        write_part(part, {**_WORKER["ident"], "trial": trial, "combination": combo}, tables)
     return trial, combo, results, contribution_rows
 
 

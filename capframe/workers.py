@@ -45,6 +45,9 @@ def stop_on_signals():
         return
 
     def handler(signum, frame):
+        if getattr(_in_section, "active", False):
+            _deferred.append(signum)  # raised when the part being written is whole
+            return
         raise Interrupted(signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
@@ -55,10 +58,40 @@ def stop_on_signals():
             signal.signal(s, h)
 
 
+_WRITING = threading.Lock()
+_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+_deferred: list[int] = []
+"""Signals that came while the main thread was in :func:`uninterrupted`."""
+_in_section = threading.local()
+
+
+@contextlib.contextmanager
+def uninterrupted():
+    """A block that SIGTERM, SIGINT and a parent's death wait for (writing one trial's
+    files: it takes milliseconds), so that a stopped run leaves only complete parts. In a
+    worker the signals are blocked meanwhile; under :func:`stop_on_signals` the handler
+    defers them to the end of the block."""
+    main = threading.current_thread() is threading.main_thread()
+    with _WRITING:
+        if main:
+            signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
+            _in_section.active = True
+        try:
+            yield
+        finally:
+            if main:
+                _in_section.active = False
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)  # delivered now
+    if main and _deferred:
+        raise Interrupted(_deferred.pop())
+
+
 def _watch_parent(parent: int) -> None:
+    signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)  # signals go to the main thread
     while True:
         if os.getppid() != parent:
-            os._exit(1)  # the parent is gone: nobody will read what this worker makes
+            with _WRITING:  # never in the middle of a part
+                os._exit(1)  # the parent is gone: nobody will read what this worker makes
         threading.Event().wait(PARENT_POLL_S)
 
 
