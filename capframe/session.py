@@ -228,38 +228,44 @@ class Session:
         Every argument is checked first, and a bad one raises :class:`EvidenceError` naming
         it, its value and what is valid, with the pending batch unchanged: ``action`` an
         integer in ``0..n_actions - 1`` (Python or numpy, never a bool or float);
-        ``observation`` and ``next_observation`` the same in ``0..n_states - 1`` when
+        ``observation`` (and ``next_observation``) the same in ``0..n_states - 1`` when
         :attr:`n_states` is set; ``enabled`` indices in range or a bool mask of length
-        ``n_actions``; ``reward`` a finite real number; the flags bools."""
+        ``n_actions``; ``exploratory`` a bool; with :attr:`wants_outcomes`, ``reward`` a
+        finite real number and ``terminated`` and ``truncated`` bools (without it they are
+        not used, and not checked)."""
         n = self.n_actions
         if type(action) is not int or not 0 <= action < n:
             _index(action, "action", n)
         ns = self.n_states
         if ns and (type(observation) is not int or not 0 <= observation < ns):
             _index(observation, "observation", ns)
-        if type(exploratory) is not bool or type(terminated) is not bool or \
-                type(truncated) is not bool:
-            _flags(exploratory=exploratory, terminated=terminated, truncated=truncated)
-        # x - x is 0.0 for a finite float, NaN for NaN and the infinities
-        if reward is not None and (type(reward) is not float or reward - reward != 0.0):
-            _real(reward)
-        if ns and next_observation is not None and (type(next_observation) is not int or
-                                                    not 0 <= next_observation < ns):
-            _index(next_observation, "next_observation", ns)
-        if enabled is None or enabled is self.enabled_actions:
-            row = self.enabled_mask  # shared, read-only bool row
-        else:
-            row = self._as_row(enabled)
-        if exploratory and not self.wants_exploratory:
-            return False
-        if self.wants_outcomes:
+        if type(exploratory) is not bool:
+            _flags(exploratory=exploratory)
+        outcomes = self.wants_outcomes
+        if outcomes:  # what followed is checked where a source reads it (else unused)
             if next_observation is None or reward is None:
+                if exploratory and not self.wants_exploratory:
+                    return False  # a step that is dropped needs no outcome
                 names = [getattr(s, "name", type(s).__name__)
                          for s, r in zip(self.sources, self._reads) if "outcomes" in r]
                 raise EvidenceError(
                     f"evidence source(s) {names} read what followed each action: call "
                     "observe(..., next_observation=..., reward=..., terminated=..., "
                     "truncated=...)")
+            if ns and (type(next_observation) is not int or not 0 <= next_observation < ns):
+                _index(next_observation, "next_observation", ns)
+            # x - x is 0.0 for a finite float, NaN for NaN and the infinities
+            if type(reward) is not float or reward - reward != 0.0:
+                _real(reward)
+            if type(terminated) is not bool or type(truncated) is not bool:
+                _flags(terminated=terminated, truncated=truncated)
+        if enabled is None or enabled is self.enabled_actions:
+            row = self.enabled_mask  # shared, read-only bool row
+        else:
+            row = self._as_row(enabled)
+        if exploratory and not self.wants_exploratory:
+            return False
+        if outcomes:
             self._next.append(next_observation)
             self._rewards.append(reward)
             self._terminated.append(terminated)
