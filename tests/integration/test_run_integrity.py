@@ -351,3 +351,16 @@ def test_a_run_killed_after_pretraining_can_start_again_without_force(whole, tmp
     run(whole[0], out)
     assert (out / "returns.csv").read_bytes() == (whole[1] / "returns.csv").read_bytes()
     assert not (out / ".returns.csv.abc.tmp").exists()
+
+
+def test_a_full_disk_is_named_before_pretraining(whole, tmp_path, monkeypatch):
+    import collections
+
+    import capframe.rundir as rundir
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(rundir.shutil, "disk_usage", lambda path: usage(10**9, 10**9, 4096))
+    out = tmp_path / "full"
+    with pytest.raises(ConfigError, match="MiB free, the run needs about"):
+        run(whole[0], out)
+    assert not (out / "bank.npz").exists()
