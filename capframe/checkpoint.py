@@ -300,9 +300,9 @@ def _require_regular(path: Path, what: str, absent: str) -> None:
                 "a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
                 "a character device" if stat.S_ISCHR(st.st_mode) else
                 "a block device" if stat.S_ISBLK(st.st_mode) else
-                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a plain file")
-        raise CheckpointError(f"{what}: not a regular file ({kind}); give the path of a file "
-                              "written by capframe")
+                "a socket" if stat.S_ISSOCK(st.st_mode) else "another kind of file")
+        raise CheckpointError(f"{what}: not a regular file but {kind}; give the path of a "
+                              "file written by capframe")
 
 
 def _read_bytes(path: Path) -> bytes:
