@@ -6,8 +6,9 @@ a load after a change to the manifest alone gives exactly the saved arrays; with
 checksum forged to match (the one thing a checksum cannot catch), what loads is still typed
 as the learner reads it (float, finite, of its shape; counts non-negative integers).
 
-``CAPFRAME_FUZZ_EXAMPLES`` sets the examples per test (default 25, a few seconds in all);
-e.g. ``CAPFRAME_FUZZ_EXAMPLES=2000 pytest tests/unit/test_checkpoint_fuzz.py
+Examples per test: ``CAPFRAME_FUZZ_EXAMPLES`` when set, else the hypothesis profile's with
+``HYPOTHESIS_PROFILE=fuzz`` (2,000, tests/conftest.py), else 25 (a few seconds in all); e.g.
+``HYPOTHESIS_PROFILE=fuzz pytest -m fuzz tests/unit/test_checkpoint_fuzz.py
 --hypothesis-show-statistics``.
 """
 
@@ -34,7 +35,10 @@ from capframe.errors import CheckpointError
 from capframe.outcomes import OutcomeCounts
 from capframe_plugins.learners.tabular_q import TabularQ
 
-EXAMPLES = int(os.environ.get("CAPFRAME_FUZZ_EXAMPLES", "25"))
+pytestmark = pytest.mark.fuzz
+
+EXAMPLES = int(os.environ.get("CAPFRAME_FUZZ_EXAMPLES") or (
+    settings.default.max_examples if os.environ.get("HYPOTHESIS_PROFILE") == "fuzz" else 25))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
