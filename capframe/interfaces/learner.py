@@ -97,5 +97,7 @@ class Learner(abc.ABC):
     def load(self, path: str | Path) -> None:
         from capframe.checkpoint import load_arrays
 
-        arrays, _ = load_arrays(path, expected_meta={"learner": type(self).__name__})
+        declare = getattr(self, "state_schema", None)  # what each array must be, if declared
+        arrays, _ = load_arrays(path, expected_meta={"learner": type(self).__name__},
+                                schema=declare() if callable(declare) else None)
         self.load_state_dict(arrays)

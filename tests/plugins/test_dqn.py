@@ -120,7 +120,7 @@ def test_loading_into_another_task_or_shape_fails_with_saved_and_expected(chain_
     wider = make(params=attrs.evolve(SMALL, hidden=(16,)))
     with pytest.raises(CheckpointError, match=r"hidden"):
         wider.load(path)
-    with pytest.raises(CheckpointError, match=r"saved shape \(5, 32\), expected \(5, 16\)"):
+    with pytest.raises(CheckpointError, match=r"shape: saved \(5, 32\), expected \(5, 16\)"):
         wider.load_state_dict(chain_learner.state_dict())
     nav = make(NavigationTask())
     with pytest.raises(CheckpointError, match="task: saved 'ChainTask', expected "
@@ -558,3 +558,34 @@ def test_a_bank_of_ensembles_answers_with_the_means(tmp_path):
     np.testing.assert_array_equal(v, bank.values(states))
     online = loaded.initial_policy("random")
     assert isinstance(online, DQNEnsemble) and online is not loaded.random_policy
+
+
+@pytest.mark.parametrize("edit", ["empty steps", "negative steps", "float steps",
+                                  "int weights", "complex weights", "string weights",
+                                  "nan weights", "float visits"])
+def test_a_mistyped_dqn_state_is_refused_by_name(edit):
+    """A DQN checkpoint's arrays are checked against what they will be used as (issue:
+    an empty ``steps`` gave an IndexError; other dtypes were converted silently)."""
+    lr = make()
+    state = lr.state_dict()
+    name = lr.net.names[0]
+    if edit == "empty steps":
+        state["steps"] = np.array([], dtype=np.int64)
+    elif edit == "negative steps":
+        state["steps"] = np.array([-3], dtype=np.int64)
+    elif edit == "float steps":
+        state["steps"] = np.array([3.5])
+    elif edit == "int weights":
+        state[name] = state[name].astype(np.int8)
+    elif edit == "complex weights":
+        state[name] = state[name].astype(np.complex64)
+    elif edit == "string weights":
+        state[name] = state[name].astype("U5")
+    elif edit == "nan weights":
+        state[name] = state[name].copy()
+        state[name].flat[0] = np.nan
+    else:
+        state["visits"] = state["visits"].astype(np.float64)
+    with pytest.raises(CheckpointError, match=r"dqn state"):
+        make().load_state_dict(state)
+    make().load_state_dict(lr.state_dict())  # the untouched state loads

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capframe.errors import CheckpointError
+from capframe.checkpoint import ArraySpec, check_arrays
 
 from .network import QNetwork
 
@@ -34,36 +34,27 @@ def network_state(net: QNetwork, steps: int, visits) -> dict[str, np.ndarray]:
     return out
 
 
-def _checked(state: dict[str, np.ndarray], net: QNetwork) -> dict[str, np.ndarray]:
-    """The weight arrays of ``state`` as float32, after checking names, shapes and values."""
-    names = net.names
-    want = names + [TARGET + n for n in names]
-    missing = [k for k in want if k not in state]
-    if missing:
-        raise CheckpointError(f"dqn state lacks arrays {missing}; saved {sorted(state)}")
-    arrays = {}
-    for k in want:
-        v = np.asarray(state[k])
-        shape = tuple(net.shapes[names.index(k.removeprefix(TARGET))])
-        if v.shape != shape:
-            raise CheckpointError(f"dqn array {k!r}: saved shape {v.shape}, expected "
-                                  f"{shape} (network {list(net.sizes)})")
-        if not np.all(np.isfinite(v)):
-            raise CheckpointError(f"dqn array {k!r} contains non-finite values")
-        arrays[k] = v.astype(np.float32)
-    return arrays
+def state_schema(net: QNetwork, n_states: int) -> dict[str, ArraySpec]:
+    """What a checkpoint's arrays must be: float, finite weights of the network's shapes
+    (online and target), a non-empty non-negative integer step count, and non-negative
+    integer visit counts, one per state."""
+    schema = {}
+    for name, shape in zip(net.names, net.shapes):
+        spec = ArraySpec(kind="f", shape=tuple(shape), finite=True)
+        schema[name] = schema[TARGET + name] = spec
+    schema["steps"] = ArraySpec(kind="iu", ndim=1, min_length=1, minimum=0, required=False)
+    schema["visits"] = ArraySpec(kind="iu", shape=(n_states,), minimum=0, required=False)
+    return schema
 
 
 def read_network_state(state: dict[str, np.ndarray], net: QNetwork, n_states: int):
     """``(online, target, steps, visits)`` from checkpoint arrays fit for ``net`` over
     ``n_states`` states: the two flat float32 parameter vectors, the step count and the
     visit counts (a list of ints; zeros if the checkpoint has none)."""
-    arrays = _checked(state, net)
+    check_arrays(state, state_schema(net, n_states),
+                 where=f"dqn state (network {[int(n) for n in net.sizes]})")
+    online, target = (np.concatenate([np.asarray(state[prefix + n], dtype=np.float32).ravel()
+                                      for n in net.names]) for prefix in ("", TARGET))
+    steps = int(np.asarray(state["steps"])[0]) if "steps" in state else 0
     visits = state.get("visits")
-    if visits is not None and np.shape(visits) != (n_states,):
-        raise CheckpointError(f"dqn visit counts: saved shape {np.shape(visits)}, "
-                              f"expected ({n_states},)")
-    online, target = (np.concatenate([arrays[prefix + n].ravel() for n in net.names])
-                      for prefix in ("", TARGET))
-    steps = int(np.asarray(state.get("steps", 0)).ravel()[0])
     return online, target, steps, [0] * n_states if visits is None else [int(v) for v in visits]
