@@ -76,6 +76,24 @@ def _real(value: Any) -> None:
                             f"{_short(value)} ({type(value).__name__})")
 
 
+def _weights(weights: Sequence[float] | None, n_sources: int) -> list[float]:
+    weights = [1.0] * n_sources if weights is None else [float(w) for w in weights]
+    if len(weights) != n_sources or not all(np.isfinite(w) and w > 0 for w in weights):
+        raise ConfigError(f"weights must be one positive, finite number per evidence source "
+                          f"({n_sources}), got {weights!r}")
+    return weights
+
+
+def _n_states(n_states, context: EvidenceContext) -> int:
+    if n_states is None:  # observations are state indices where the task has them
+        n_states = int(getattr(context.task, "n_discrete_states", 0) or 0)
+    if isinstance(n_states, bool) or not isinstance(n_states, (int, np.integer)) or \
+            n_states < 0:
+        raise ConfigError(f"n_states must be a non-negative integer (0: observations are "
+                          f"not state indices), got {n_states!r}")
+    return int(n_states)
+
+
 class Session:
     """Capability estimation alongside any learner."""
 
@@ -96,16 +114,9 @@ class Session:
         self.n_actions = self.requirements.shape[0]
         self.model = model
         self.sources = list(sources)
-        if weights is None:
-            weights = [1.0] * len(self.sources)
-        weights = [float(w) for w in weights]
-        if len(weights) != len(self.sources) or not all(np.isfinite(w) and w > 0
-                                                          for w in weights):
-            raise ConfigError(f"weights must be one positive, finite number per evidence source "
-                              f"({len(self.sources)}), got {weights!r}")
-        self.weights = weights
+        self.weights = _weights(weights, len(self.sources))
         """Tempering per source: ``log post = log prior + sum_s w_s L_s``."""
-        self._weighted = any(w != 1.0 for w in weights)
+        self._weighted = any(w != 1.0 for w in self.weights)
         self._reads = [_reads(src) for src in self.sources]
         self._informative = [src.informativeness for src in self.sources
                              if callable(getattr(src, "informativeness", None))]
@@ -125,26 +136,11 @@ class Session:
                                       requirements=self.requirements)
         for src in self.sources:
             src.bind(context)
-        if n_states is None:  # observations are state indices where the task has them
-            n_states = int(getattr(context.task, "n_discrete_states", 0) or 0)
-        if isinstance(n_states, bool) or not isinstance(n_states, (int, np.integer)) or \
-                n_states < 0:
-            raise ConfigError(f"n_states must be a non-negative integer (0: observations are "
-                              f"not state indices), got {n_states!r}")
-        self.n_states = int(n_states)
+        self.n_states = _n_states(n_states, context)
         """Observations (and next observations) must be integer state indices in
         ``0..n_states - 1``; 0: observations of any kind, unchecked. Default: the task's
         ``n_discrete_states`` (with :meth:`from_task`), else 0."""
-        self._obs: list = []
-        self._actions: list[int] = []
-        self._enabled: list = []
-        self._extras: list = []
-        self._next: list = []
-        self._rewards: list[float] = []
-        self._terminated: list[bool] = []
-        self._truncated: list[bool] = []
-        self._explored: list[bool] = []
-        self._pending_greedy = 0
+        self._clear_pending()
         self.n_evidence = 0
         """Non-exploratory pairs used as evidence so far (Alg. 1's ``j``)."""
         self.n_steps = 0
@@ -242,23 +238,10 @@ class Session:
         if type(exploratory) is not bool:
             _flags(exploratory=exploratory)
         outcomes = self.wants_outcomes
-        if outcomes:  # what followed is checked where a source reads it (else unused)
-            if next_observation is None or reward is None:
-                if exploratory and not self.wants_exploratory:
-                    return False  # a step that is dropped needs no outcome
-                names = [getattr(s, "name", type(s).__name__)
-                         for s, r in zip(self.sources, self._reads) if "outcomes" in r]
-                raise EvidenceError(
-                    f"evidence source(s) {names} read what followed each action: call "
-                    "observe(..., next_observation=..., reward=..., terminated=..., "
-                    "truncated=...)")
-            if ns and (type(next_observation) is not int or not 0 <= next_observation < ns):
-                _index(next_observation, "next_observation", ns)
-            # x - x is 0.0 for a finite float, NaN for NaN and the infinities
-            if type(reward) is not float or reward - reward != 0.0:
-                _real(reward)
-            if type(terminated) is not bool or type(truncated) is not bool:
-                _flags(terminated=terminated, truncated=truncated)
+        # what followed is checked where a source reads it (else unused)
+        if outcomes and not self._outcome_ok(exploratory, next_observation, reward,
+                                             terminated, truncated):
+            return False  # a step that is dropped needs no outcome
         if enabled is None or enabled is self.enabled_actions:
             row = self.enabled_mask  # shared, read-only bool row
         else:
@@ -284,6 +267,29 @@ class Session:
             self.flush()
             return True
         return False
+
+    def _outcome_ok(self, exploratory, next_observation, reward, terminated, truncated
+                    ) -> bool:
+        """Check what followed a step (see :meth:`observe`); False for a step without one
+        that is dropped anyway (exploratory, and no source reads those)."""
+        if next_observation is None or reward is None:
+            if exploratory and not self.wants_exploratory:
+                return False
+            names = [getattr(s, "name", type(s).__name__)
+                     for s, r in zip(self.sources, self._reads) if "outcomes" in r]
+            raise EvidenceError(
+                f"evidence source(s) {names} read what followed each action: call "
+                "observe(..., next_observation=..., reward=..., terminated=..., "
+                "truncated=...)")
+        ns = self.n_states
+        if ns and (type(next_observation) is not int or not 0 <= next_observation < ns):
+            _index(next_observation, "next_observation", ns)
+        # x - x is 0.0 for a finite float, NaN for NaN and the infinities
+        if type(reward) is not float or reward - reward != 0.0:
+            _real(reward)
+        if type(terminated) is not bool or type(truncated) is not bool:
+            _flags(terminated=terminated, truncated=truncated)
+        return True
 
     def _as_row(self, enabled) -> np.ndarray:
         """``enabled`` (action indices or a bool mask) as a new bool row, checked."""
@@ -335,6 +341,19 @@ class Session:
             return np.broadcast_to(first, (len(self._enabled), self.n_actions))
         return np.stack(self._enabled)
 
+    def _clear_pending(self) -> None:
+        """A new, empty batch (the lists of the one just scored stay with it)."""
+        self._obs: list = []
+        self._actions: list[int] = []
+        self._enabled: list = []
+        self._extras: list = []
+        self._next: list = []
+        self._rewards: list[float] = []
+        self._terminated: list[bool] = []
+        self._truncated: list[bool] = []
+        self._explored: list[bool] = []
+        self._pending_greedy = 0
+
     def flush(self) -> None:
         """Score the pending pairs now (even if fewer than ``l``) and update."""
         if not self._actions:
@@ -349,10 +368,7 @@ class Session:
         batch = EvidenceBatch(self._obs, np.array(self._actions, dtype=np.intp),
                               self._mask_rows(), self.n_evidence - self._pending_greedy,
                               self._extras, exploratory=explored, **outcomes)
-        self._obs, self._actions, self._enabled, self._extras = [], [], [], []
-        self._next, self._rewards, self._terminated, self._truncated = [], [], [], []
-        self._explored = []
-        self._pending_greedy = 0
+        self._clear_pending()
         greedy = None
         total = np.zeros(self.space.n_combinations)
         parts = []
