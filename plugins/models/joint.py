@@ -35,6 +35,11 @@ def _change_rate(instance, attribute, value):
         raise ValueError(f"change_rate must lie in [0, 0.5), got {value!r}")
 
 
+FAST_PATH_LIMIT = 1e300
+"""Evidence values beyond this magnitude (and NaN, infinities) take the numpy path, which
+shifts by the finite maximum before exponentiating; the pure-Python path does not."""
+
+
 @attrs.frozen
 class JointParams:
     """Parameters of the exact joint model (the prior comes from the agent's ``prior``)."""
@@ -116,7 +121,7 @@ class JointCapabilityModel(CapabilityModel):
         if self._any_ruled_out:
             return False
         for v in ll:
-            if not -1e300 < v < 1e300:  # NaN, inf, or huge: take the careful path
+            if not -FAST_PATH_LIMIT < v < FAST_PATH_LIMIT:  # NaN, inf or huge: careful path
                 return False
         f = self.forgetting
         m_ll = max(ll)
