@@ -386,7 +386,7 @@ def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, 
     with contextlib.closing(results):
         for i, (trial, combo, res, crows) in enumerate(results):
             done[(trial, combo)] = (res, crows)
-            if (i + 1) % step == 0 and i + 1 < len(jobs):
+            if (i == 0 or (i + 1) % step == 0) and i + 1 < len(jobs):  # the first: an ETA
                 elapsed = time.perf_counter() - t1
                 left = elapsed / (i + 1) * (len(jobs) - i - 1)
                 log(f"  {i + 1}/{len(jobs)} jobs done ({elapsed:.0f} s, about {left:.0f} s "
