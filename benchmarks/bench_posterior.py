@@ -1,0 +1,136 @@
+"""Posterior update plus marginals of the joint model: the implementation before the fast
+path (commit 3bc4cc7, loaded from git into a temporary module) against the current one,
+side by side in one process.
+
+How it is measured: one ``update(ll)`` followed by reading ``marginals``, timed with
+``time.perf_counter``; the reported number is the minimum over many repeats (the machine is
+shared and noisy; more repeats at small k). The evidence alternates ``+v, -v`` over eight
+random vectors (normal, sd 2), so the posterior stays away from degenerate concentration
+(whose underflowing ``exp`` is slow for both implementations) and every repeat does the
+same work. Rows for ``change_rate = 0`` (exact Bayes, the paper configs) and ``1e-4`` (the
+plugin's default). k > 16 (beyond what ``CapabilitySpace`` allows) uses a stand-in space
+with the same ``k``, ``n_combinations`` and ``bits``. Peak memory: ``tracemalloc`` over construction and one update.
+
+    python benchmarks/bench_posterior.py            # k = 2 .. 20, peak memory at k = 20
+    python benchmarks/bench_posterior.py --k24      # also peak memory at k = 24 (~1 GB)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BASELINE = "3bc4cc7"
+sys.path.insert(0, str(ROOT))
+
+from capframe.capabilities import CapabilitySpace  # noqa: E402
+from capframe_plugins.models.joint import JointCapabilityModel as New  # noqa: E402
+
+
+def _old_class():
+    src = subprocess.run(["git", "show", f"{BASELINE}:plugins/models/joint.py"], cwd=ROOT,
+                         check=True, capture_output=True, text=True).stdout
+    path = Path(tempfile.mkdtemp()) / "joint_before_fast_path.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("joint_before_fast_path", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.JointCapabilityModel
+
+
+class _WideSpace:
+    """A stand-in for :class:`CapabilitySpace` beyond its k <= 16 limit (what the models
+    read: ``k``, ``n_combinations``, ``bits``), for timing and memory only."""
+
+    def __init__(self, k: int):
+        self.k, self.n_combinations = k, 1 << k
+        self.names = tuple(f"c{j}" for j in range(k))
+
+    @property
+    def bits(self) -> np.ndarray:
+        idx = np.arange(self.n_combinations)[:, None]
+        return ((idx >> np.arange(self.k)[None, :]) & 1).astype(np.float64)
+
+    def independent_log_prior(self, p: float) -> np.ndarray:
+        idx = np.arange(self.n_combinations)
+        out = np.zeros(self.n_combinations)
+        for j in range(self.k):
+            out += np.where(idx >> j & 1, np.log(p), np.log1p(-p))
+        return out
+
+
+def _space(k: int):
+    return CapabilitySpace(tuple(f"c{j}" for j in range(k))) if k <= 16 else _WideSpace(k)
+
+
+def _repeats(k: int) -> int:
+    return {2: 20000, 4: 20000, 8: 10000, 12: 1000, 16: 60, 20: 6}.get(k, 100)
+
+
+def _time(cls, k: int, change_rate: float, repeats: int) -> float:
+    space = _space(k)
+    model = cls(space, space.independent_log_prior(0.7), change_rate=change_rate)
+    rng = np.random.default_rng(k)
+    half = [rng.normal(size=space.n_combinations) * 2.0 for _ in range(4)]
+    lls = [s * v for v in half for s in (1.0, -1.0)]
+    best = float("inf")
+    for r in range(repeats):
+        ll = lls[r % 8]
+        t0 = time.perf_counter()
+        model.update(ll)
+        model.marginals
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e6
+
+
+def _peak_mb(cls, k: int) -> float:
+    space = _space(k)
+    prior = space.independent_log_prior(0.7)
+    ll = np.zeros(space.n_combinations)
+    tracemalloc.start()
+    model = cls(space, prior, change_rate=1e-4)
+    model.update(ll)
+    model.marginals
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    del model
+    return peak / 2**20
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--k24", action="store_true", help="also peak memory at k = 24")
+    ap.add_argument("--ks", default="2,4,8,12,16,20")
+    args = ap.parse_args()
+    old = _old_class()
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"numpy {np.__version__}, python {platform.python_version()}")
+    print("update + marginals, min over repeats, microseconds")
+    print(f"{'k':>3} {'change_rate':>11} {'repeats':>8} {'before':>11} {'now':>10} {'ratio':>7}")
+    for k in (int(x) for x in args.ks.split(",")):
+        for h in (0.0, 1e-4):
+            reps = _repeats(k)
+            t_old = _time(old, k, h, max(2, reps // 3) if k >= 16 else reps)
+            t_new = _time(New, k, h, reps)
+            print(f"{k:>3} {h:>11g} {reps:>8} {t_old:>11.1f} {t_new:>10.1f} "
+                  f"{t_old / t_new:>6.1f}x")
+    print("peak memory (tracemalloc, construction + one update, change_rate 1e-4)")
+    print(f"  k = 20: before {_peak_mb(old, 20):.0f} MB, now {_peak_mb(New, 20):.0f} MB")
+    if args.k24:
+        print(f"  k = 24: now {_peak_mb(New, 24):.0f} MB (before: the (2**k, k) bits table "
+              f"alone is {2**24 * 24 * 8 / 2**20:.0f} MB)")
+
+
+if __name__ == "__main__":
+    main()
