@@ -41,8 +41,6 @@ class TabularQParams:
 class TabularQ(Learner):
     """Q-table over ``n_states`` x ``n_actions``."""
 
-    observation_kind = "index"
-
     def __init__(self, n_states: int, n_actions: int, params: TabularQParams | None = None):
         if n_states <= 0 or n_actions <= 0:
             raise ValueError(f"need n_states > 0 and n_actions > 0, got {n_states}, {n_actions}")
