@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import click
@@ -16,6 +17,28 @@ def _fail(exc: Exception) -> None:
     click.echo(f"error: {exc}", err=True)
     usage = (ConfigError, UnknownComponentError, PluginError)
     sys.exit(EXIT_USAGE if isinstance(exc, usage) else 1)
+
+
+def _what_is_kept(out) -> str:
+    from capframe.rundir import RunDir
+
+    if RunDir(out).is_run():
+        return (f"the finished trials are kept in {Path(out) / 'parts'}; run the same "
+                "command with --resume to finish")
+    return "the run had not started its trials; run the same command again"
+
+
+def _system_failure(exc, what: str) -> None:
+    """The machine failed the run (a full disk, a worker killed by the system): one line,
+    exit 1."""
+    if isinstance(exc, OSError):
+        from capframe.rundir import os_reason
+
+        cause = f"{exc.filename or 'a file'}: {os_reason(exc)}"
+    else:
+        cause = "a worker process died (killed by the system, out of memory?)"
+    click.echo(f"error: {cause}; {what}", err=True)
+    sys.exit(1)
 
 
 def _interrupted(exc, what: str) -> None:
@@ -110,6 +133,8 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
         _fail(exc)
     except Interrupted as exc:
         _interrupted(exc, "pre-training stopped, no bank saved")
+    except (OSError, BrokenProcessPool) as exc:
+        _system_failure(exc, "no bank saved")
     click.echo(f"saved {path} and {path.name}.json ({time.perf_counter() - t0:.1f} s)")
 
 
@@ -124,7 +149,8 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
               help="Use this pre-trained bank instead of pre-training.")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG plots.")
 @click.option("--force", is_flag=True,
-              help="Write into an --out that holds files capframe did not write.")
+              help="Write into an --out that holds files capframe did not write (a "
+                   "finished or interrupted run there is still refused: --resume).")
 @click.option("--allow-large", is_flag=True,
               help="Run even when the estimated memory exceeds half of this machine's.")
 @SET_OPTION
@@ -141,8 +167,9 @@ def run(config, out, workers, resume, bank, no_plots, force, allow_large, overri
     except CapframeError as exc:
         _fail(exc)
     except Interrupted as exc:
-        _interrupted(exc, f"the finished trials are kept in {Path(out) / 'parts'}; run the "
-                          "same command with --resume to finish")
+        _interrupted(exc, _what_is_kept(out))
+    except (OSError, BrokenProcessPool) as exc:
+        _system_failure(exc, _what_is_kept(out))
     click.echo(format_summary(summary))
 
 

@@ -42,10 +42,15 @@ def _flag(name: str) -> bool:
     return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
 
 
+def _dist_name(ep) -> str:
+    """An entry point's distribution name ("?" when its metadata has none)."""
+    return (getattr(ep.dist, "name", None) or "?") if ep.dist else "?"
+
+
 def _entry_points():
     eps = metadata.entry_points(group=GROUP)
     seen = set()
-    for ep in sorted(eps, key=lambda e: (e.dist.name if e.dist else "", e.name)):
+    for ep in sorted(eps, key=lambda e: (_dist_name(e), e.name)):
         key = (ep.name, ep.value)
         if key in seen:  # the same distribution found twice on sys.path
             continue
@@ -96,8 +101,8 @@ def get_plugin_manager(extra_plugins=()) -> tuple[pluggy.PluginManager, dict, li
     no_auto = _flag("CAPFRAME_DISABLE_PLUGIN_AUTOLOAD")
     found_own = False
     for ep in _entry_points():
-        dist = ep.dist.name if ep.dist else "?"
-        version = ep.dist.version if ep.dist else "?"
+        dist = _dist_name(ep)
+        version = (getattr(ep.dist, "version", None) or "?") if ep.dist else "?"
         own = dist.lower() == OWN_DISTRIBUTION
         found_own |= own
         if no_auto and not own:
@@ -241,8 +246,15 @@ def _collect_banks(pm, providers, registry: Registry, strict: bool, broken: list
         impl.function = guarded
     for name in registry.names("learner"):
         builder = caller(learner=name)
-        if builder is not None:
-            registry.banks[name] = builder
+        if builder is None:
+            continue
+        if not all(callable(getattr(builder, m, None)) for m in ("pretrain", "load")):
+            _quarantine(registry.get("learner", name).provider,
+                        "answered capframe_policy_bank() with no bank builder",
+                        f"{builder!r} lacks pretrain(cfg, workers) and load(cfg, path)",
+                        strict, False, broken)
+            continue
+        registry.banks[name] = builder
 
 
 def _call(caller, pm, providers, strict: bool, broken: list) -> list:
@@ -251,6 +263,8 @@ def _call(caller, pm, providers, strict: bool, broken: list) -> list:
     while True:
         try:
             return [specs for specs in caller() if specs is not None]
+        except PluginError:
+            raise  # a guarded impl made its failure fatal (strict, or capframe's own)
         except PLUGIN_FAILURES as exc:
             wrappers = [i for i in caller.get_hookimpls()
                         if i.hookwrapper or getattr(i, "wrapper", False)]

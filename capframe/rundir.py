@@ -24,7 +24,9 @@ import io
 import json
 import math
 import os
+import re
 import shutil
+import stat
 from pathlib import Path
 
 from capframe.checkpoint import atomic_write_bytes
@@ -82,14 +84,22 @@ class RunDir:
         holding it is named by pid."""
         import fcntl
 
+        lock = self.out / LOCK_NAME
         try:
             if self.out.exists() and not self.out.is_dir():
                 raise ConfigError(f"--out {self.out}: exists and is not a directory")
             self.out.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
         except OSError as exc:
-            raise ConfigError(f"--out {self.out}: cannot write there ({_os_reason(exc)}); "
+            if exc.errno == errno.ELOOP:  # never write through a link someone put there
+                raise ConfigError(f"--out {self.out}: {LOCK_NAME} is a symbolic link; remove "
+                                  "it or choose another --out") from None
+            raise ConfigError(f"--out {self.out}: cannot write there ({os_reason(exc)}); "
                               "choose a writable folder") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise ConfigError(f"--out {self.out}: {LOCK_NAME} is not a regular file; remove "
+                              "it or choose another --out")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -107,7 +117,7 @@ class RunDir:
             probe.unlink()
         except OSError as exc:
             self.close()
-            raise ConfigError(f"--out {self.out}: cannot write there ({_os_reason(exc)}); "
+            raise ConfigError(f"--out {self.out}: cannot write there ({os_reason(exc)}); "
                               "choose a writable folder") from None
 
     def close(self) -> None:
@@ -125,7 +135,7 @@ class RunDir:
         """Names at the top of ``DIR`` that capframe did not write. Before a run started
         here (no ``parts/config.sha256``), everything is foreign but the lock and ``keep``
         (e.g. the bank the user passed)."""
-        keep = {Path(k).resolve() for k in keep}
+        keep = {os.path.realpath(k) for k in keep}  # realpath: no error on a link loop
         own = {LOCK_NAME}
         if self.is_run():
             own |= set(RESULT_FILES) | {"parts"}
@@ -133,9 +143,9 @@ class RunDir:
             own |= {DEFAULT_BANK, DEFAULT_BANK + ".json"}
         found = []
         for entry in sorted(self.out.iterdir()):
-            if entry.name in own or entry.resolve() in keep:
+            if entry.name in own or os.path.realpath(entry) in keep:
                 continue
-            if entry.name.startswith(".") and entry.name.endswith(".tmp") and entry.is_file():
+            if _is_own_temporary(entry):
                 continue  # a temporary file of an interrupted write
             found.append(entry.name + ("/" if entry.is_dir() else ""))
         return found
@@ -181,7 +191,8 @@ class RunDir:
         self.parts.mkdir(parents=True, exist_ok=True)
         for folder in (self.out, self.parts):  # half-written files of a killed run
             for tmp in folder.glob(".*.tmp"):
-                tmp.unlink()
+                if _is_own_temporary(tmp):
+                    tmp.unlink()
         atomic_write_bytes(self.config_state, digest.encode())
         atomic_write_bytes(self.bank_state, bank_digest.encode())
 
@@ -327,6 +338,14 @@ def _int(text: str) -> int:
         raise _Reject(f"{text!r} is not an integer") from None
 
 
+_TEMPORARY = re.compile(r"^\..+\.([0-9a-f]{12}|assemble)\.tmp$")
+"""The names of capframe's temporary files (checkpoint.atomic_write_bytes, assemble)."""
+
+
+def _is_own_temporary(path: Path) -> bool:
+    return bool(_TEMPORARY.match(path.name)) and path.is_file() and not path.is_symlink()
+
+
 def _is_own_bank(path: Path) -> bool:
     """A bank with a capframe manifest (what a run killed after pre-training leaves)."""
     from capframe.checkpoint import FORMAT, manifest_path
@@ -338,7 +357,8 @@ def _is_own_bank(path: Path) -> bool:
     return isinstance(manifest, dict) and manifest.get("format") == FORMAT and path.is_file()
 
 
-def _os_reason(exc: OSError) -> str:
+def os_reason(exc: OSError) -> str:
+    """A short, plain reason for an OS error (for a one-line message)."""
     if exc.errno == errno.ENAMETOOLONG:
         return "the path is too long"
     if exc.errno in (errno.ENOTDIR, errno.EEXIST):
@@ -371,5 +391,5 @@ def check_writable(path: str | Path) -> None:
         probe.write_bytes(b"capframe checks that this folder is writable\n")
         probe.unlink()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot write there ({_os_reason(exc)}); choose a "
+        raise ConfigError(f"{path}: cannot write there ({os_reason(exc)}); choose a "
                           "writable path") from None

@@ -51,11 +51,13 @@ def stop_on_signals():
         raise Interrupted(signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    _deferred.clear()
     try:
         yield
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        _deferred.clear()
 
 
 _WRITING = threading.Lock()
@@ -83,7 +85,9 @@ def uninterrupted():
                 _in_section.active = False
                 signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)  # delivered now
     if main and _deferred:
-        raise Interrupted(_deferred.pop())
+        signum = _deferred[0]
+        _deferred.clear()
+        raise Interrupted(signum)
 
 
 def _watch_parent(parent: int) -> None:
@@ -95,9 +99,12 @@ def _watch_parent(parent: int) -> None:
         threading.Event().wait(PARENT_POLL_S)
 
 
-def _start_worker(parent: int, initializer, initargs) -> None:
+def _start_worker(initializer, initargs) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # the process that started this one: the run's (fork), or a forkserver that exits with
+    # it (forkserver, the default on Linux from Python 3.14)
+    parent = os.getppid()
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
     if initializer is not None:
         initializer(*initargs)
@@ -109,9 +116,10 @@ class Pool:
     workers at once; a job half done leaves nothing (parts are written atomically)."""
 
     def __init__(self, workers: int, initializer: Callable | None = None,
-                 initargs: tuple = ()):
-        self._ex = ProcessPoolExecutor(max_workers=workers, initializer=_start_worker,
-                                       initargs=(os.getpid(), initializer, initargs))
+                 initargs: tuple = (), mp_context=None):
+        self._ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp_context,
+                                       initializer=_start_worker,
+                                       initargs=(initializer, initargs))
 
     def map(self, fn: Callable, jobs: Iterable[Any]) -> Iterator[Any]:
         # not Executor.map: closing its iterator cancels the pending futures, which races

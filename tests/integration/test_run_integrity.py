@@ -347,10 +347,10 @@ def test_a_run_killed_after_pretraining_can_start_again_without_force(whole, tmp
     for name in ("bank.npz", "bank.npz.json"):
         shutil.copy(whole[1] / name, out / name)
     (out / ".capframe.lock").write_text("12345\n")
-    (out / ".returns.csv.abc.tmp").write_text("half")
+    (out / ".returns.csv.0123456789ab.tmp").write_text("half")
     run(whole[0], out)
     assert (out / "returns.csv").read_bytes() == (whole[1] / "returns.csv").read_bytes()
-    assert not (out / ".returns.csv.abc.tmp").exists()
+    assert not (out / ".returns.csv.0123456789ab.tmp").exists()
 
 
 def test_a_full_disk_is_named_before_pretraining(whole, tmp_path, monkeypatch):
@@ -364,3 +364,36 @@ def test_a_full_disk_is_named_before_pretraining(whole, tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="MiB free, the run needs about"):
         run(whole[0], out)
     assert not (out / "bank.npz").exists()
+
+
+def test_a_lock_that_is_a_symlink_is_refused_and_its_target_untouched(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious data\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".capframe.lock").symlink_to(victim)
+    with pytest.raises(ConfigError, match="symbolic link"):
+        RunDir(out).open()
+    assert victim.read_text() == "precious data\n"
+
+
+def test_the_users_tmp_files_and_link_loops_are_foreign(whole, tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / ".notes.tmp").write_text("the user's\n")
+    (out / "loop").symlink_to(out / "loop")
+    with pytest.raises(ConfigError, match=r"did not write \(\.notes\.tmp, loop\)"):
+        run(whole[0], out)
+    run(whole[0], out, force=True)
+    assert (out / ".notes.tmp").read_text() == "the user's\n"
+
+
+def test_workers_under_forkserver_do_not_take_the_forkserver_for_a_dead_parent():
+    """Python 3.14 starts workers through a forkserver on Linux: a worker's parent is the
+    forkserver, which is alive while the run is."""
+    import multiprocessing
+
+    from capframe.workers import Pool
+
+    with Pool(2, mp_context=multiprocessing.get_context("forkserver")) as pool:
+        assert list(pool.map(abs, [-1, -2, -3])) == [1, 2, 3]
