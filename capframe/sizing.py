@@ -63,14 +63,19 @@ def _physical_memory() -> int | None:
 def run_size(cfg, n_combinations: int, k: int) -> RunSize:
     """The size of experiment config ``cfg`` over ``n_combinations`` persons with ``k``
     capabilities: an estimating agent records at most one update per ``batch_length``
-    steps of an episode of at most ``max_steps`` (the task's, else
-    :data:`DEFAULT_HORIZON`), every ``record_every``-th of them, plus the prior."""
+    steps of an episode of at most ``max_steps`` (the task's or the online person's,
+    whichever is longer, else :data:`DEFAULT_HORIZON`), every ``record_every``-th of them,
+    plus the prior; with ``record_contributions``, each update's rows per source too."""
     e = cfg.experiment
     jobs = e.trials * n_combinations
     estimating = sum(a != "rl" for a in e.agents)
-    horizon = getattr(cfg.task.params, "max_steps", DEFAULT_HORIZON)
+    person = getattr(cfg.person, "task_params", None)  # the online person's task, if set
+    horizon = max(getattr(p, "max_steps", DEFAULT_HORIZON) for p in (cfg.task.params, person)
+                  if p is not None)
     per_episode = -(-horizon // cfg.agent.batch_length) / e.record_every
     cells = int(jobs * estimating * k * (e.episodes * per_episode + 1))
+    if e.record_contributions:  # one row per update, source and capability, three values
+        cells *= 1 + 3 * max(1, len([c for c in cfg.evidence if c.enabled]))
     return RunSize(jobs, jobs * len(e.agents) * e.episodes, cells)
 
 
