@@ -69,6 +69,7 @@ class RunDir:
         self.config_state = self.parts / "config.sha256"
         self.bank_state = self.parts / "bank.sha256"
         self._lock_fd: int | None = None
+        self._created_lock = False
 
     # -- opening --------------------------------------------------------------------------
 
@@ -89,6 +90,7 @@ class RunDir:
             if self.out.exists() and not self.out.is_dir():
                 raise ConfigError(f"--out {self.out}: exists and is not a directory")
             self.out.mkdir(parents=True, exist_ok=True)
+            self._created_lock = not os.path.lexists(lock)
             fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
         except OSError as exc:
             if exc.errno == errno.ELOOP:  # never write through a link someone put there
@@ -162,6 +164,8 @@ class RunDir:
                               "choose another --out")
         foreign = self.foreign_files(keep)
         if foreign and not force:
+            if self._created_lock:  # leave the user's folder as it was
+                (self.out / LOCK_NAME).unlink(missing_ok=True)
             shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more"
                                               if len(foreign) > 5 else "")
             raise ConfigError(f"--out {self.out} holds files capframe did not write ({shown}); "

@@ -61,6 +61,8 @@ def stop_on_signals():
 
 
 _WRITING = threading.Lock()
+_IN_WORKER = False
+"""Set in worker processes (:func:`_start_worker`)."""
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 _deferred: list[int] = []
 """Signals that came while the main thread was in :func:`uninterrupted`."""
@@ -73,7 +75,9 @@ def uninterrupted():
     files: it takes milliseconds), so that a stopped run leaves only complete parts. In a
     worker the signals are blocked meanwhile; under :func:`stop_on_signals` the handler
     defers them to the end of the block."""
-    main = threading.current_thread() is threading.main_thread()
+    # in a worker SIGTERM is blocked in every thread (a waiter thread takes it and waits
+    # for this lock), so only the lock is needed there
+    main = threading.current_thread() is threading.main_thread() and not _IN_WORKER
     with _WRITING:
         if main:
             signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
@@ -99,9 +103,20 @@ def _watch_parent(parent: int) -> None:
         threading.Event().wait(PARENT_POLL_S)
 
 
+def _await_sigterm() -> None:
+    signal.sigwait({signal.SIGTERM})
+    with _WRITING:  # never in the middle of a part
+        os._exit(128 + signal.SIGTERM)
+
+
 def _start_worker(initializer, initargs) -> None:
+    global _IN_WORKER
+    _IN_WORKER = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # blocked before any other thread exists (torch's, BLAS's), so every thread inherits
+    # it and only the waiter takes a SIGTERM
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    threading.Thread(target=_await_sigterm, daemon=True).start()
     # the process that started this one: the run's (fork), or a forkserver that exits with
     # it (forkserver, the default on Linux from Python 3.14)
     parent = os.getppid()

@@ -174,6 +174,7 @@ def test_a_folder_with_the_users_files_is_refused_without_force(whole, tmp_path,
     with pytest.raises(ConfigError, match=rf"capframe did not write \({name}\)"):
         run(whole[0], out)
     assert (out / name).read_text() == "the user's own file\n"
+    assert sorted(p.name for p in out.iterdir()) == [name]  # the folder as it was
     run(whole[0], out, force=True)
     assert (out / "returns.csv").read_bytes() == (whole[1] / "returns.csv").read_bytes()
 
