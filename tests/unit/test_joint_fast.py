@@ -92,10 +92,12 @@ def _agree(model, ref_log, ref_marg, where=""):
     assert np.abs(got_log[keep] - ref_log[keep]).max(initial=0.0) <= LOG_ATOL, f"log {where}"
 
 
-def _evidence(rng, n, scale, p_ruled, offset):
+def _evidence(rng, n, scale, p_ruled, offset, keep=None):
     ll = rng.normal(size=n) * scale + offset
     ll[rng.random(n) < p_ruled] = -np.inf
-    ll[rng.integers(n)] = offset  # never all ruled out
+    # never all ruled out; with ``keep``, one combination allowed by every step (else a
+    # sequence of updates can rule out all the belief allows, which the model refuses)
+    ll[rng.integers(n) if keep is None else keep] = offset
     return ll
 
 
@@ -112,16 +114,18 @@ def test_fast_path_equals_the_reference(k, seed, forgetting, change_rate, scale,
     rng = np.random.default_rng(seed)
     space = _space(k)
     prior = space.independent_log_prior(rng.uniform(0.1, 0.9, size=k))
+    keep = int(rng.integers(space.n_combinations))
     if prior_ruled:
         prior[rng.random(space.n_combinations) < 0.2] = -np.inf
-        prior[rng.integers(space.n_combinations)] = 0.0
+        prior[keep] = 0.0
     model = JointCapabilityModel(space, prior, forgetting=forgetting, change_rate=change_rate)
     ref = _Reference(space, prior, forgetting, change_rate)
     assert model._dense is not None  # the fast path is what this test checks
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the fast path warns about nothing
         for t in range(steps):
-            ll = _evidence(rng, space.n_combinations, scale, p_ruled, offset if t % 2 else 0)
+            ll = _evidence(rng, space.n_combinations, scale, p_ruled, offset if t % 2 else 0,
+                           keep)
             model.update(ll)
             ref.update(ll)
             _agree(model, ref.log, ref.marginals, f"after update {t}")
