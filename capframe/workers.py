@@ -5,7 +5,8 @@
   is; the caller stops its pool and exits with a one-line message.
 * :class:`Pool`: a process pool whose workers ignore SIGINT (a Ctrl-C reaches the parent
   alone), die with the parent (each watches its parent's pid and exits when it is gone,
-  even after a ``kill -9``), and are terminated when the pool is closed on an error.
+  even after a ``kill -9``), and are terminated when the pool is closed on an error; none
+  stops in the middle of :func:`uninterrupted` (a part being written).
 """
 
 from __future__ import annotations
@@ -73,8 +74,9 @@ _in_section = threading.local()
 def uninterrupted():
     """A block that SIGTERM, SIGINT and a parent's death wait for (writing one trial's
     files: it takes milliseconds), so that a stopped run leaves only complete parts. In a
-    worker the signals are blocked meanwhile; under :func:`stop_on_signals` the handler
-    defers them to the end of the block."""
+    worker, SIGTERM is blocked in every thread and a waiter thread that takes it waits for
+    this block; in the main process the signals are blocked meanwhile, and under
+    :func:`stop_on_signals` the handler defers them to the end of the block."""
     # in a worker SIGTERM is blocked in every thread (a waiter thread takes it and waits
     # for this lock), so only the lock is needed there
     main = threading.current_thread() is threading.main_thread() and not _IN_WORKER
