@@ -314,12 +314,12 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log)
         done.update(kept)
         t_online = time.perf_counter() - t1
-        summary = _write_results(cfg, rd, bank, done, plots)
+        summary, files, t_plots = _results(cfg, rd, bank, done, plots)
         wall = time.perf_counter() - t_start
         summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
-                                  "online": round(t_online, 2),
-                                  "plots": summary.pop("_plots_s"), "workers": workers}
-        rd.assemble({**summary.pop("_files"),
+                                  "online": round(t_online, 2), "plots": t_plots,
+                                  "workers": workers}
+        rd.assemble({**files,
                      "summary.json": json.dumps(summary, indent=2).encode(),
                      "manifest.json": json.dumps(manifest(cfg, bank, workers, digest),
                                                  indent=2, default=str).encode()})
@@ -394,11 +394,11 @@ def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, 
     return done
 
 
-def _write_results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict,
-                   plots: bool) -> dict:
-    """Merge every trial in a fixed order (agent, trial, combination, episode) into the
-    final files' bytes (``summary["_files"]``, moved into place by the caller), compute
-    the summary and draw the plots."""
+def _results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, plots: bool
+             ) -> tuple[dict, dict[str, bytes], float]:
+    """Merge every trial in a fixed order (agent, trial, combination, episode): ``(summary,
+    the final CSVs' bytes by name (the caller moves them into place), seconds drawing the
+    plots)``."""
     from capframe.results import summarise
 
     names, space = bank.space.names, bank.space
@@ -435,9 +435,7 @@ def _write_results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: di
         from capframe.plotting import plot_all
 
         plot_all(rd.out, cfg, space, returns, estimates)
-    summary["_plots_s"] = round(time.perf_counter() - t2, 2) if plots else 0.0
-    summary["_files"] = files
-    return summary
+    return summary, files, round(time.perf_counter() - t2, 2) if plots else 0.0
 
 
 def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str) -> dict:
