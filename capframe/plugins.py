@@ -249,7 +249,8 @@ def _collect_banks(pm, providers, registry: Registry, strict: bool, broken: list
         if builder is None:
             continue
         if not all(callable(getattr(builder, m, None)) for m in ("pretrain", "load")):
-            _quarantine(registry.get("learner", name).provider,
+            provider = next(s.provider for s in registry.all("learner") if s.name == name)
+            _quarantine(provider,
                         "answered capframe_policy_bank() with no bank builder",
                         f"{builder!r} lacks pretrain(cfg, workers) and load(cfg, path)",
                         strict, False, broken)
