@@ -154,3 +154,20 @@ def test_a_plugin_that_exits_at_import_cannot_silence_the_command(code):
     assert result.returncode == 0, result.stderr
     assert "navigation" in result.stdout  # the command did its work
     assert "their-dist" in result.stderr and "SystemExit" in result.stderr
+
+
+@pytest.mark.parametrize("answer", ["junk", "raises"])
+def test_a_failing_or_junk_bank_hook_is_quarantined(answer, monkeypatch):
+    monkeypatch.delenv("CAPFRAME_STRICT_PLUGINS", raising=False)
+
+    @capframe.hookimpl
+    def capframe_policy_bank(learner):
+        if answer == "raises":
+            raise RuntimeError("bank boom")
+        return object() if learner == "tabular-q" else None
+
+    with pytest.warns(plugins.PluginLoadWarning, match="bank boom|no bank builder"):
+        reg = plugins.build_registry(extra_plugins=[
+            _module("bank_plugin", capframe_policy_bank=capframe_policy_bank)])
+    assert "tabular-q" not in reg.banks  # the default bank stays
+    assert "dqn-conditioned" in reg.banks  # the built-in answer still counts
