@@ -30,7 +30,7 @@ import stat
 from pathlib import Path
 
 from capframe.checkpoint import atomic_write_bytes
-from capframe.errors import CheckpointError, ConfigError
+from capframe.errors import ConfigError
 
 LOCK_NAME = ".capframe.lock"
 PART_FORMAT = "capframe-part/1"
@@ -372,15 +372,6 @@ def os_reason(exc: OSError) -> str:
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return "permission denied"
     return exc.strerror or str(exc)
-
-
-def read_csv_rows(path: Path) -> list[list[str]]:
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except OSError as exc:
-        raise CheckpointError(f"cannot read {path}: {exc}") from None
-    return rows[1:]
 
 
 def check_writable(path: str | Path) -> None:

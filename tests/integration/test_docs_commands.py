@@ -28,7 +28,6 @@ import re
 import shlex
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -242,9 +241,7 @@ def _run_page(page, tmp_path, monkeypatch, with_dqn):
     for p, line, command in doc_commands():
         if (p == page and _runnable(command) and command not in ELSEWHERE_NORM
                 and (with_dqn or not _uses_dqn(command))):
-            start = time.perf_counter()
             _execute(command, work, monkeypatch)
-            print(f"{time.perf_counter() - start:6.1f} s  {command}")  # shown with -s
 
 
 # --- the commands listed as run elsewhere ------------------------------------------------

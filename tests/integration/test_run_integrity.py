@@ -263,14 +263,18 @@ def test_binary_config(tmp_path):
     _refused(_cli("run", str(bad), "--out", str(tmp_path / "o")), "not a text file")
 
 
-def test_huge_config_is_refused_at_once(tmp_path):
+def test_huge_config_is_refused_at_once(tmp_path, monkeypatch):
+    import capframe.config
+
+    def never(text):
+        raise AssertionError("a config over the size limit was parsed")
+
     big = tmp_path / "big.toml"
     big.write_text("".join(f"key{i} = {i}\n" for i in range(200_000)))
-    t0 = time.perf_counter()
+    monkeypatch.setattr(capframe.config.tomllib, "loads", never)  # refused unread
     result = _cli("run", str(big), "--out", str(tmp_path / "o"))
     _refused(result, "bytes")
     assert len(result.output) < 2000
-    assert time.perf_counter() - t0 < 30  # generous: it reads nothing but the size
 
 
 def test_many_problems_are_capped(tmp_path):
@@ -332,12 +336,11 @@ def test_unwritable_pretrain_out_fails_before_pretraining(whole, tmp_path):
 
 
 def test_a_run_too_large_for_the_machine_is_refused_before_pretraining(whole, tmp_path):
-    t0 = time.perf_counter()
     result = _cli("run", str(whole[0]), "--out", str(tmp_path / "o"),
                   "--set", "experiment.trials=1000000000000")
     _refused(result, "too large", "--allow-large", "agent-episodes")
-    assert time.perf_counter() - t0 < 30
-    assert not (tmp_path / "o" / "bank.npz").exists()
+    assert "pre-trained" not in result.output and "this run:" not in result.output
+    assert not (tmp_path / "o").exists()  # refused before the folder is touched
 
 
 def test_a_run_killed_after_pretraining_can_start_again_without_force(whole, tmp_path):
