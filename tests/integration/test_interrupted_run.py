@@ -38,18 +38,21 @@ def test_kill_then_resume_equals_an_uninterrupted_run(tmp_path):
     proc = _run([str(cfg), "--out", str(cut), "--no-plots"])
     parts = cut / "parts"
     for _ in range(4800):  # poll (at most ~4 minutes) until a few trials are on disk
-        done = list(parts.glob("*.returns.csv")) if parts.exists() else []
+        done = list(parts.glob("*.part.json")) if parts.exists() else []
         if len(done) >= 3:
             break
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
-    finished = sorted(p.name for p in parts.glob("*.returns.csv"))
+    # a trial is finished once its manifest is written (after both CSVs); the kill may land
+    # between a trial's two CSVs, and that trial is simply not finished
+    finished = sorted(p.name for p in parts.glob("*.part.json"))
     assert 3 <= len(finished) < 24, finished  # killed in the middle
-    # every finished part is whole: its estimates file exists and both parse to the end
-    for ret in parts.glob("*.returns.csv"):
-        est = ret.with_name(ret.name.replace(".returns.csv", ".estimates.csv"))
-        assert est.is_file()
+    # every finished part is whole: both CSVs exist and parse to the end
+    for manifest in parts.glob("*.part.json"):
+        stem = manifest.name[: -len(".part.json")]
+        ret, est = parts / f"{stem}.returns.csv", parts / f"{stem}.estimates.csv"
+        assert ret.is_file() and est.is_file(), stem
         assert ret.read_text().endswith("\n") and est.read_text().endswith("\n")
     assert not (cut / "returns.csv").exists()  # no merged output from a half run
 
