@@ -160,6 +160,20 @@ class Task(gym.Env, abc.ABC):
         Only for a task with a fixed person (``capabilities`` not ``None``)."""
         return None
 
+    def vector_steps(self, combinations):
+        """Optional lock-step path: an object that steps ``len(combinations)`` copies of
+        this task (with this task's parameters, copy ``i`` with the fixed person
+        ``combinations[i]``) as arrays, with ``reset(rows, uniforms) -> states`` and
+        ``step(rows, actions, uniforms) -> (states, rewards, terminated, truncated)``.
+        ``rows`` are the copies to advance (distinct indices), ``actions`` one per row, and
+        ``uniforms.take(rows_that_draw)`` gives each listed copy its next uniform: the path
+        must draw, per copy, exactly where and in the order that ``reset_index`` /
+        ``step_index`` call ``self._rng.random()``, so that a copy given its task's stream
+        behaves as that task does (the conformance kit compares them). Default ``None``:
+        no lock-step path (the engine runs this task one step at a time). See
+        docs/plugins.md, "A lock-step path"."""
+        return None
+
     # -- to implement -----------------------------------------------------------------------
     @abc.abstractmethod
     def reset_index(self, *, seed: int | None = None) -> int:

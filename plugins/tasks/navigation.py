@@ -363,6 +363,12 @@ class NavigationTask(Task):
         return TabularModel(probs, rewards, note=f"perceived distance taken as the true one; "
                                                  f"P(|noise| >= 0.5) = {miss:.2g} per step")
 
+    def vector_steps(self, combinations):
+        """The lock-step path (:mod:`capframe_plugins.tasks.navigation_vector`)."""
+        from capframe_plugins.tasks.navigation_vector import NavigationSteps
+
+        return NavigationSteps(self, combinations)
+
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:
         return np.array([self.x, self.y, self.perceived, self.doors[0], self.doors[1]],
