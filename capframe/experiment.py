@@ -26,6 +26,7 @@ from capframe.bank import PolicyBank
 from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
+from capframe.lockstep.run import choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
                              RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, read_part,
                              write_part)
@@ -295,6 +296,10 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         if resume:
             rd.check_same_run(digest, None)
         log(f"this run: {size.describe()}")
+        n_combos = len(combinations(cfg, space))
+        lockstep = choose_engine(  # before pre-training: a config it refuses stops here
+            cfg, make_person(cfg, combinations(cfg, space)[0]),
+            cfg.experiment.trials * n_combos * len(cfg.experiment.agents), workers, log)
         t0 = time.perf_counter()
         bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log)
         bank_digest = sha256_file(bank_file)
@@ -311,7 +316,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
         log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
             f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
-        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log)
+        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log, lockstep)
         done.update(kept)
         t_online = time.perf_counter() - t1
         summary, files, t_plots = _results(cfg, rd, bank, done, plots)
@@ -377,12 +382,23 @@ def _plan_jobs(cfg: ExperimentConfig, rd: RunDir, space, ident: dict, resume: bo
     return kept, jobs
 
 
+def _lockstep_chunk(chunk):
+    return lockstep_job(chunk, _WORKER)
+
+
 def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, ident: dict,
-              t1: float, log) -> dict:
-    """Run the jobs; ``(trial, combo) -> (results, contribution rows)``."""
+              t1: float, log, lockstep: bool = False) -> dict:
+    """Run the jobs (``lockstep``: in chunks stepped together); ``(trial, combo) ->
+    (results, contribution rows)``."""
     done = {}
     step = max(1, len(jobs) // 10)
-    results = map_jobs(_trial_job, jobs, workers, _init_worker, (cfg, bank_file, ident))
+    if lockstep:
+        parts = chunks(jobs, len(cfg.experiment.agents), workers)
+        results = map_jobs(_lockstep_chunk, parts, min(workers, len(parts)), _init_worker,
+                           (cfg, bank_file, ident))
+        results = (job for chunk in results for job in chunk)
+    else:
+        results = map_jobs(_trial_job, jobs, workers, _init_worker, (cfg, bank_file, ident))
     with contextlib.closing(results):
         for i, (trial, combo, res, crows) in enumerate(results):
             done[(trial, combo)] = (res, crows)

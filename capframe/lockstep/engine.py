@@ -162,17 +162,15 @@ class Engine:
         req = sess.req  # (A, k)
         prob = np.prod(np.where(req[None], marg[:, None, :], 1.0), axis=2)  # (w, A)
         weights = np.where(masked[worth], (_entropy(prob) + 0.01) * info[worth], 0.0)
-        total = np.zeros(len(worth))
-        for j in range(r.n_actions):
-            total = total + weights[:, j]
-        left = r.agent_u.take(wr) * total
-        pick = np.full(len(worth), -1, dtype=np.intp)
-        last = np.full(len(worth), -1, dtype=np.intp)
-        for j in range(r.n_actions):
-            m = masked[worth, j]
-            left = np.where(m, left - weights[:, j], left)
-            pick = np.where((pick < 0) & m & (left <= 0.0), j, pick)
-            last = np.where(m, j, last)
+        # as the scalar loop: the sum, then u * sum minus each weight in turn (exact)
+        total = np.cumsum(weights, axis=1)[:, -1]
+        start = (r.agent_u.take(wr) * total)[:, None]
+        left = np.subtract.accumulate(np.hstack([start, weights]), axis=1)[:, 1:]
+        m = masked[worth]
+        hit = m & (left <= 0.0)
+        first = hit.argmax(axis=1)
+        last = r.n_actions - 1 - m[:, ::-1].argmax(axis=1)
+        pick = np.where(hit.any(axis=1), first, -1)
         out[worth] = np.where(pick < 0, last, pick)
         r.probes[wr] += 1
         return out

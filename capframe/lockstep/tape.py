@@ -17,7 +17,7 @@ import random
 
 import numpy as np
 
-BLOCK = 256
+BLOCK = 2048
 """Uniforms drawn per copy at a refill."""
 
 
@@ -39,18 +39,17 @@ class Uniforms:
         self._buf = np.empty((n, 2 * block))
         for i, rs in enumerate(self._src):
             self._buf[i] = rs.random_sample(2 * block)
+        self._width = 2 * block
+        self._flat = self._buf.reshape(-1)  # a view: one gather per take
         self._pos = np.zeros(n, dtype=np.intp)
-        self.drawn = np.zeros(n, dtype=np.int64)
-        """Uniforms each copy has used."""
 
     def take(self, rows: np.ndarray) -> np.ndarray:
         """The next uniform of each copy in ``rows`` (distinct indices), moving them on."""
         pos = self._pos[rows]
-        out = self._buf[rows, pos]
+        out = self._flat.take(rows * self._width + pos)
         pos += 1
         self._pos[rows] = pos
-        self.drawn[rows] += 1
-        if len(pos) and pos.max() >= self.block:
+        if pos.max(initial=0) >= self.block:
             self._refill(rows[pos >= self.block])
         return out
 

@@ -1,0 +1,114 @@
+"""The lock-step engine inside ``capframe run``: which configs it covers, and the worker
+job that runs a chunk of trials and writes their parts."""
+
+from __future__ import annotations
+
+from capframe.errors import ConfigError
+from capframe.rundir import write_part
+from capframe.workers import uninterrupted
+
+AUTO_RUNS_PER_WORKER = 48
+"""``engine = "auto"`` takes the lock-step engine from this many runs (trials x persons x
+agents) per worker: below it the loop engine is faster (benchmarks/bench_lockstep.py: a
+lock-step iteration costs about the same for 10 runs as for 400)."""
+
+CHUNK_RUNS = 1200
+"""Runs stepped together at most; a larger experiment is split into chunks of this size
+(each chunk's arrays: about 0.2 MB a run on navigation)."""
+
+_POLICY_COVERED = {("every", "paper"), ("learned", "paper"), ("learned", "masked-combination")}
+
+
+def engine_problems(cfg, task) -> list[str]:
+    """Why the lock-step engine cannot run ``cfg`` (empty: it can). ``task``: an instance
+    of the config's task with a fixed person."""
+    problems = []
+    if cfg.learner.name != "tabular-q":
+        problems.append(f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q")
+    if task.vector_steps([task.combination]) is None:
+        problems.append(f"task {cfg.task.name!r} has no lock-step path (Task.vector_steps, "
+                        "docs/plugins.md)")
+    if getattr(task, "has_action_validity", False):
+        problems.append(f"task {cfg.task.name!r} declares action validity, which the "
+                        "lock-step engine does not model yet")
+    for ev in cfg.evidence:
+        if not ev.enabled:
+            continue
+        p = ev.params
+        if ev.name == "policy":
+            if (p.repeats, p.variant) not in _POLICY_COVERED or p.min_state_visits:
+                problems.append(
+                    f"evidence 'policy' with repeats = {p.repeats!r}, variant = "
+                    f"{p.variant!r}, min_state_visits = {p.min_state_visits}: covered are "
+                    "repeats every with variant paper, and repeats learned with variant "
+                    "paper or masked-combination, min_state_visits 0")
+        elif ev.name != "outcome":
+            problems.append(f"evidence {ev.name!r}: the lock-step engine has the outcome "
+                            "and policy sources only")
+    if cfg.capability_model.name != "joint" or cfg.capability_model.params.forgetting:
+        problems.append("capability model: the lock-step engine has the joint model "
+                        "without forgetting")
+    if task.capability_space.k > 10:
+        problems.append(f"{task.capability_space.k} capabilities: the lock-step engine "
+                        "holds each run's 2**k posterior and stops at k = 10")
+    if cfg.agent.evidence_min_visits:
+        problems.append("agent.evidence_min_visits > 0 is not in the lock-step engine")
+    if cfg.person.changes:
+        problems.append("[person] changes are not in the lock-step engine")
+    if cfg.experiment.record_contributions:
+        problems.append("experiment.record_contributions is not in the lock-step engine")
+    return problems
+
+
+def choose_engine(cfg, task, n_runs: int, workers: int, log) -> bool:
+    """Whether to run lock-step: ``engine = "lockstep"`` (a ConfigError listing what it
+    does not cover), ``"loop"``, or ``"auto"`` (said in one line either way)."""
+    engine = cfg.experiment.engine
+    if engine == "loop":
+        return False
+    problems = engine_problems(cfg, task)
+    if engine == "lockstep":
+        if problems:
+            raise ConfigError("experiment.engine = \"lockstep\" does not cover this config:\n"
+                              + "\n".join(f"  - {p}" for p in problems)
+                              + "\n(use engine = \"auto\" or \"loop\")")
+        return True
+    if problems:
+        log(f"engine: loop ({problems[0]})")
+        return False
+    if n_runs < AUTO_RUNS_PER_WORKER * workers:
+        log(f"engine: loop ({n_runs} runs; lock-step pays from "
+            f"{AUTO_RUNS_PER_WORKER * workers} on {workers} worker(s))")
+        return False
+    log(f"engine: lock-step ({n_runs} runs together)")
+    return True
+
+
+def chunks(jobs: list, n_agents: int, workers: int) -> list[list]:
+    """The jobs in chunks: at most :data:`CHUNK_RUNS` runs each, and no more chunks than
+    needed to fill ``workers`` with at least ``AUTO_RUNS_PER_WORKER`` runs each."""
+    per = max(1, CHUNK_RUNS // n_agents)
+    fill = max(1, min(workers, len(jobs) * n_agents // AUTO_RUNS_PER_WORKER))
+    size = min(per, -(-len(jobs) // fill))
+    return [jobs[i:i + size] for i in range(0, len(jobs), size)]
+
+
+def lockstep_job(chunk, worker: dict):
+    """Run one chunk of ``(trial, combo, part)`` jobs in lock-step and write each job's
+    part: ``[(trial, combo, results, None)]`` as the loop engine's jobs return."""
+    from capframe import experiment as ex
+    from capframe.lockstep.engine import run_lockstep
+
+    cfg, bank = worker["cfg"], worker["bank"]
+    results = run_lockstep(cfg, bank, [(t, c) for t, c, _ in chunk], ex.make_person,
+                           ex.make_session)
+    out = []
+    for trial, combo, part in chunk:
+        res = results[(trial, combo)]
+        cname = bank.space.combination_name(combo)
+        ret, est = ex._job_rows(res, trial, cname, bank.space.names)
+        with uninterrupted():
+            write_part(part, {**worker["ident"], "trial": trial, "combination": combo},
+                       {"returns": ret, "estimates": est})
+        out.append((trial, combo, res, None))
+    return out
