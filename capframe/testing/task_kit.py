@@ -8,6 +8,7 @@ import numpy as np
 
 from capframe.interfaces import Task
 from capframe.testing.report import Kit, check_pickles, no_global_random, require
+from capframe.testing.vector_kit import check_vector_path
 
 
 def _in_range(env, s, after: str) -> None:
@@ -52,6 +53,9 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
         checks.append(("cues: declared, finite or NaN, and asking for them changes no rollout",
                        lambda: _check_cues(spec, probe.capability_space, seed)))
+    if probe.vector_steps([0]) is not None:
+        checks.append(("the lock-step path (vector_steps) agrees with step_index",
+                       lambda: check_vector_path(spec, seed=seed)))
     checks.append((f"{n_steps} random steps stay finite and in range",
                    lambda: _long_run(env, a_rng, n_steps, seed)))
     for name, fn in checks:

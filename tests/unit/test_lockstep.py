@@ -1,0 +1,189 @@
+"""The lock-step engine against the loop engine, its uniform streams, the navigation
+lock-step path, and the configs it covers or refuses."""
+
+from __future__ import annotations
+
+import random
+
+import attrs
+import numpy as np
+import pytest
+
+from capframe import experiment as ex
+from capframe.config import config_from_mapping as load_config_data
+from capframe.errors import ConfigError
+from capframe.lockstep.engine import run_lockstep
+from capframe.lockstep.run import chunks, choose_engine, engine_problems
+from capframe.lockstep.tape import Uniforms
+from capframe.plugins import get_registry
+from capframe.testing import ConformanceError
+from capframe.testing.vector_kit import check_vector_path
+from capframe_plugins.tasks.navigation import NavigationTask
+from capframe_plugins.tasks.navigation_vector import NavigationSteps
+
+REG = get_registry()
+
+
+def test_each_copy_draws_its_own_random_random_stream():
+    seeds = [0, 1, 7, 2**40 + 3, 2**63 - 5]
+    tape = Uniforms([random.Random(s) for s in seeds], block=4)
+    ref = [random.Random(s) for s in seeds]
+    pick = np.random.default_rng(3)
+    for _ in range(500):  # uneven draws: some copies draw, others not; blocks refill
+        rows = np.flatnonzero(pick.random(len(seeds)) < 0.5)
+        assert tape.take(rows).tolist() == [ref[i].random() for i in rows]
+
+
+def test_the_tape_starts_where_the_generator_is_and_leaves_it_alone():
+    rng = random.Random(5)
+    for _ in range(11):
+        rng.random()
+    tape = Uniforms([rng])
+    ahead = random.Random(5)
+    for _ in range(11):
+        ahead.random()
+    twelfth = ahead.random()
+    assert tape.take(np.array([0])).tolist() == [twelfth]
+    assert rng.random() == twelfth  # the generator itself was not advanced by the tape
+
+
+def test_the_navigation_lock_step_path_passes_the_kit():
+    check_vector_path(REG.get("task", "navigation"), n_steps=1500)
+
+
+class _Sloppy(NavigationSteps):
+    """Forgets the refusal draw: a person who can open never refuses."""
+
+    def step(self, rows, actions, uniforms):
+        saved, self.open = self.open, np.zeros_like(self.open)
+        try:
+            states, reward, term, trunc = super().step(rows, actions, uniforms)
+        finally:
+            self.open = saved
+        return states, reward, term, trunc
+
+
+class _SloppyTask(NavigationTask):
+    def vector_steps(self, combinations):
+        return _Sloppy(self, combinations)
+
+
+def test_the_kit_names_the_first_state_and_action_where_a_path_disagrees():
+    spec = attrs.evolve(REG.get("task", "navigation"),
+                        factory=lambda params, capabilities=None: _SloppyTask(capabilities,
+                                                                              params))
+    with pytest.raises(ConformanceError, match=r"disagrees with step_index at step \d+: "
+                                               r"copy \d+ \(person '(open|fast\+open)'\) in "
+                                               r"state \d+ with action 8 \(open_door\)"):
+        check_vector_path(spec, n_steps=3000)
+
+
+SMALL = """
+seed = 3
+[experiment]
+trials = 2
+episodes = 40
+agents = ["rl", "rlc", "rlc-kexp"]
+[task]
+name = "navigation"
+[pretrain]
+episodes = 300
+"""
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = load_config_data(_toml(SMALL))
+    return cfg, ex.pretrain(cfg, workers=1)
+
+
+def _toml(text):
+    import tomllib
+
+    return tomllib.loads(text)
+
+
+def _compare(cfg, bank, jobs):
+    lock = run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+    worst = 0.0
+    for job in jobs:
+        loop = ex.run_job(cfg, bank, *job)
+        for agent, (returns, estimates) in loop.items():
+            returns2, estimates2 = lock[job][agent]
+            assert returns2 == returns, (job, agent)  # bit for bit
+            assert [n for n, _ in estimates2] == [n for n, _ in estimates], (job, agent)
+            for (_, m1), (_, m2) in zip(estimates, estimates2):
+                worst = max(worst, float(np.abs(np.subtract(m1, m2)).max()))
+    return worst
+
+
+def test_lock_step_runs_are_the_loop_engines_runs(small):
+    cfg, bank = small
+    jobs = [(t, c) for t in range(2) for c in range(4)]
+    assert _compare(cfg, bank, jobs) < 1e-9
+
+
+def test_the_paper_estimator_in_lock_step_is_the_loop_engines(small):
+    cfg, bank = small
+    data = _toml(SMALL)
+    data["evidence"] = [{"name": "policy", "variant": "paper", "repeats": "every"}]
+    data["agent"] = {"probe": 0.0, "batch_length": 4}
+    data["experiment"]["record_every"] = 3
+    paper = load_config_data(data)
+    assert _compare(paper, bank, [(0, c) for c in range(4)]) < 1e-9
+
+
+def test_a_deterministic_case_is_the_same_trajectory(small):
+    """epsilon 0 and a task without chance: the same returns bit for bit (``_compare``);
+    the posteriors differ only by rounding (numpy's log and sums against ``math``'s)."""
+    _, bank = small
+    data = _toml(SMALL)
+    data["agent"] = {"epsilon": 0.0}
+    data["task"].update(door_open_p=0.0, slow_step_p=0.0, refuse_p=0.0, distance_noise=0.0)
+    cfg = load_config_data(data)
+    assert _compare(cfg, bank, [(0, c) for c in range(4)]) < 1e-12
+
+
+def test_chunks_do_not_change_a_run(small):
+    cfg, bank = small
+    jobs = [(t, c) for t in range(2) for c in range(4)]
+    whole = run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+    for part in (jobs[:3], jobs[3:]):
+        alone = run_lockstep(cfg, bank, part, ex.make_person, ex.make_session)
+        for job in part:
+            assert alone[job] == whole[job]
+
+
+def test_chunks_cover_every_job_once_and_fill_the_workers():
+    jobs = list(range(120))
+    for workers in (1, 2, 16):
+        parts = chunks(jobs, 3, workers)
+        assert [j for p in parts for j in p] == jobs
+        assert max(len(p) for p in parts) * 3 <= 1200
+        assert len(parts) <= max(1, workers)
+
+
+def test_uncovered_configs_are_named_and_refused_or_run_by_the_loop(small):
+    data = _toml(SMALL)
+    data["evidence"] = [{"name": "vision"}]
+    data["person"] = {"changes": [{"episode": 10, "lose": ["fast"]}]}
+    cfg = load_config_data(data)
+    task = ex.make_person(cfg, 3)
+    problems = engine_problems(cfg, task)
+    assert any("'vision'" in p for p in problems)
+    assert any("changes" in p for p in problems)
+    said = []
+    assert choose_engine(cfg, task, 10_000, 1, said.append) is False
+    assert said and said[0].startswith("engine: loop (")
+    data["experiment"]["engine"] = "lockstep"
+    with pytest.raises(ConfigError, match="does not cover this config"):
+        choose_engine(load_config_data(data), task, 10_000, 1, said.append)
+
+
+def test_auto_takes_lock_step_only_where_it_pays(small):
+    cfg, _ = small
+    task = ex.make_person(cfg, 0)
+    said = []
+    assert choose_engine(cfg, task, 24, 2, said.append) is False
+    assert choose_engine(cfg, task, 360, 2, said.append) is True
+    assert said[-1] == "engine: lock-step (360 runs together)"
