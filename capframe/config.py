@@ -24,9 +24,6 @@ def _agents(instance, attribute, value):
         raise ValueError(f"agents {bad or value!r} invalid; choose from {list(AGENTS)}")
 
 
-ENGINES = ("auto", "loop", "lockstep")
-
-
 @attrs.frozen
 class ExperimentParams:
     """The experiment grid: trials x combinations x agents (paper §VI-B)."""
@@ -50,16 +47,11 @@ class ExperimentParams:
     combinations with an absent capability."""
     record_every: int = attrs.field(default=1, validator=at_least_one)
     """Write the marginals after every this many posterior updates."""
-    engine: str = attrs.field(default="auto", validator=one_of(ENGINES))
-    """How the online runs are stepped: ``loop`` (each run on its own, one step at a time),
-    ``lockstep`` (every run together as arrays, :mod:`capframe.lockstep`; a config it does
-    not cover is refused, naming why) or ``auto`` (lock-step where it covers the config and
-    pays: at least :data:`capframe.lockstep.run.AUTO_RUNS_PER_WORKER` runs per worker).
-    The engines give the same returns and, to rounding, the same estimates."""
+    engine: str = attrs.field(default="auto", validator=one_of(("auto", "loop", "lockstep")))
+    """``loop``, ``lockstep`` or ``auto``: how the online runs are stepped (docs/design.md)."""
     record_contributions: bool = False
-    """Write ``contributions.csv``: per update, source and capability, the marginal before
-    the update, with that source's term alone, and after all sources (which source moved
-    which capability)."""
+    """Write ``contributions.csv``: per update, source and capability, the marginal before,
+    with that source's term alone, and after all sources (which source moved which one)."""
 
 
 @attrs.frozen

@@ -345,6 +345,12 @@ class OutcomeEvidence(EvidenceSource):
             memo[sa] = v
         return v
 
+    def batched(self, runs: int, *, n_states: int, **context):
+        """This source for ``runs`` runs of the lock-step engine (unbound state cleared)."""
+        from capframe_plugins.evidence.outcome_batched import OutcomeArrays
+
+        return OutcomeArrays(self, n_states, self.table.n_actions, runs)
+
     # -- scoring --------------------------------------------------------------------------
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         table = self.table

@@ -234,6 +234,13 @@ class PolicyEvidence(EvidenceSource):
             ll = ll[idx, r[None, :]]
         return ll.sum(axis=1)
 
+    def batched(self, runs: int, *, n_states: int, bank, initial_table, requirements,
+                **context):
+        """This source for ``runs`` runs of the lock-step engine (a tabular bank)."""
+        from capframe_plugins.evidence.policy_batched import PolicyArrays
+
+        return PolicyArrays(self, bank, initial_table, requirements, runs, n_states)
+
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         p = self.params
         if p.repeats == "learned":
