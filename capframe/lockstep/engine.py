@@ -49,7 +49,6 @@ class _Runs:
         self.n_states, self.n_actions = q0.shape
         self.sessions = None
         if len(self.sess_rows):
-            trial, combo, agent = self.ident[self.sess_rows[0]]
             template = make_session(cfg, tasks[self.sess_rows[0]], bank,
                                     initial_policy=learner.copy())
             self.sessions = BatchedSessions(template, bank, len(self.sess_rows),

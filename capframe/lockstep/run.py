@@ -25,9 +25,15 @@ def engine_problems(cfg, task) -> list[str]:
     problems = []
     if cfg.learner.name != "tabular-q":
         problems.append(f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q")
-    if task.vector_steps([task.combination]) is None:
-        problems.append(f"task {cfg.task.name!r} has no lock-step path (Task.vector_steps, "
-                        "docs/plugins.md)")
+    try:
+        path = task.vector_steps([task.combination])
+    except Exception as exc:  # a plugin's path that fails is the loop engine's business
+        problems.append(f"task {cfg.task.name!r}: vector_steps raised "
+                        f"{type(exc).__name__}: {exc}")
+    else:
+        if path is None:
+            problems.append(f"task {cfg.task.name!r} has no lock-step path "
+                            "(Task.vector_steps, docs/plugins.md)")
     if getattr(task, "has_action_validity", False):
         problems.append(f"task {cfg.task.name!r} declares action validity, which the "
                         "lock-step engine does not model yet")
