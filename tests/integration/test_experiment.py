@@ -277,7 +277,8 @@ def test_cli_check_task_navigation():
     result = CliRunner().invoke(main, ["check", "task", "navigation"])
     assert result.exit_code == 0, result.output
     ok = [line for line in result.stdout.splitlines() if line.startswith("ok  ")]
-    assert len(ok) == 9  # eight checks and the cue checks (navigation has cues)
+    assert len(ok) == 10  # eight checks, the cue check and the lock-step path check
+    assert "ok  the lock-step path (vector_steps) agrees with step_index" in ok
 
 
 def test_cli_check_unknown_task_exits_2():
