@@ -369,6 +369,15 @@ class NavigationTask(Task):
 
         return NavigationSteps(self, combinations)
 
+    def compiled_steps(self):
+        """The compiled lock-step path (:mod:`capframe_plugins.tasks.navigation_kernel`),
+        or None without numba."""
+        try:
+            from capframe_plugins.tasks import navigation_kernel as kernel
+        except ImportError:
+            return None
+        return kernel.compiled(self)
+
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:
         return np.array([self.x, self.y, self.perceived, self.doors[0], self.doors[1]],

@@ -1,0 +1,112 @@
+"""The compiled lock-step engine: :mod:`capframe.lockstep.kernel` driven from Python.
+
+Used (``engine = "lockstep"`` or ``"auto"``) when numba is installed and the task offers
+``compiled_steps()``; it runs exactly the runs :mod:`capframe.lockstep.engine` runs, each on
+its own thread slot, with no per-step Python.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capframe import seeding
+from capframe.agent import AGENTS
+
+
+def available(task) -> bool:
+    """numba importable and a compiled path for ``task``."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return getattr(task, "compiled_steps", lambda: None)() is not None
+
+
+def _outcome_tuple(part):
+    if part is None:
+        z = np.zeros(0)
+        return (0, 1, np.zeros(1, np.int64), np.zeros((1, 1)), z, np.zeros((1, 1)),
+                np.zeros(1, np.bool_), z, z, 1.0, 0.5, 0.5, False, 1)
+    kind = {"model": 0, "state": 1, "state-reward": 2}[part.kind]
+    return (kind, part.n_codes, part.codes, part.counts, part.pools, part.totals, part.has,
+            part.novel_pool, part.rewards, part.alpha, part.lapse, part.keep,
+            bool(part.adapt), part.n_actions)
+
+
+def _policy_tuple(part, n_comb):
+    if part is None:
+        z = np.zeros((1, 1, 1))
+        return (0, z, z, np.zeros((1, 1)), 1.0, 0.5)
+    mode = 0 if part.repeats == "every" else (2 if part.variant == "masked-combination" else 1)
+    table = part.table if mode == 0 else np.zeros((1, 1, 1))
+    return (mode, np.ascontiguousarray(table), np.ascontiguousarray(part.q),
+            np.ascontiguousarray(part.q0), float(part.p.temperature), float(part.p.mixture))
+
+
+def _session_tuple(cfg, template, bank, q0, n_states):
+    """The sessions' constants, the outcome and policy tables, the informativeness."""
+    from capframe.lockstep.estimator import BatchedSessions
+
+    b = BatchedSessions(template, bank, 1, n_states, q0)
+    names = [type(arrays).__name__ for arrays, _, _ in b.parts]
+    outcome = next((a for a, _, _ in b.parts if type(a).__name__ == "OutcomeArrays"), None)
+    policy = next((a for a, _, _ in b.parts if type(a).__name__ == "PolicyArrays"), None)
+    weights = np.array([1.0 if w is None else w for _, w, _ in b.parts])
+    se = (b.l, bool(b.observe_all), float(b.d), float(b.h), np.asarray(b.stationary, float),
+          b.bits, np.asarray(b.req, np.bool_), cfg.experiment.record_every, weights,
+          np.array([r for _, _, r in b.parts], np.bool_),
+          np.array([0 if n == "OutcomeArrays" else 1 for n in names], np.int64),
+          b.logp[0].copy(), b.marginals[0].copy(), b.enabled[0].copy(), int(b.estimate[0]))
+    info = b.info if b.info is not None else np.ones(q0.shape)
+    return se, _outcome_tuple(outcome), _policy_tuple(policy, b.n_comb), info
+
+
+def run_compiled(cfg, bank, jobs, make_person, make_session) -> dict:
+    """As :func:`capframe.lockstep.engine.run_lockstep`, compiled."""
+    from capframe.lockstep import kernel
+    from capframe.lockstep.mt import state_of, uniform
+
+    agents = [AGENTS.index(a) for a in cfg.experiment.agents]
+    ident = [(t, c, a) for t, c in jobs for a in agents]
+    tasks = []
+    for trial, combo, _ in ident:
+        task = make_person(cfg, combo)
+        task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.ENVIRONMENT, trial, combo))
+        tasks.append(task)
+    path = tasks[0].compiled_steps()
+    env_mts = np.stack([state_of(t._rng) for t in tasks])
+    ag_mts = np.stack([state_of(seeding.python_rng(cfg.seed, seeding.AGENT, t, c, a))
+                       for t, c, a in ident])
+    states = np.stack([path.initial_state(c) for _, c, _ in ident])
+    learner = bank.initial_policy(cfg.experiment.init)
+    q0 = np.ascontiguousarray(learner.table)
+    first = next((i for i, (_, _, a) in enumerate(ident) if a > 0), 0)
+    se, o, pol, info = _session_tuple(
+        cfg, make_session(cfg, tasks[first], bank, initial_policy=learner.copy()), bank, q0,
+        q0.shape[0])
+    p = cfg.agent
+    ag = (p.epsilon, -1.0 if p.epsilon_final is None else p.epsilon_final,
+          float(max(1, p.epsilon_decay_episodes)), p.probe, float(p.probe_decay), p.advice,
+          float(p.advice_decay), learner.alpha, learner.gamma)
+    n, episodes = len(ident), cfg.experiment.episodes
+    most = episodes * path.max_steps // (se[0] * se[7]) + 2
+    returns = np.zeros((n, episodes))
+    rec_n = np.zeros((n, most + 1), np.int64)
+    rec_m = np.zeros((n, most + 1, se[5].shape[1]))
+    rec_m[:, 0] = se[12]
+    n_rec = np.ones(n, np.int64)
+    finals = np.zeros((n, 2), np.int64)
+    kernel.run_all(np.array([a for _, _, a in ident], np.int64), states, env_mts, ag_mts, q0,
+                   ag, (path.ints, path.floats), o, pol, se, np.ascontiguousarray(bank.tabular),
+                   np.ascontiguousarray(info, float), returns, rec_n, rec_m, n_rec, finals,
+                   path.reset, path.step, uniform)
+    out: dict = {}
+    for i, (trial, combo, agent) in enumerate(ident):
+        est = []
+        if agent > 0:
+            est = [(int(rec_n[i, j]), tuple(rec_m[i, j].tolist())) for j in range(n_rec[i])]
+            n_ev, updates = int(finals[i, 0]), int(finals[i, 1])
+            if updates and est[-1][0] != n_ev and updates % se[7]:
+                est.append((n_ev, tuple(rec_m[i, -1].tolist())))
+        out.setdefault((trial, combo), {})[AGENTS[agent]] = (returns[i].tolist(), est)
+    return out

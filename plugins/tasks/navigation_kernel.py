@@ -1,0 +1,106 @@
+"""The navigation task compiled with numba, for the compiled lock-step engine
+(:meth:`NavigationTask.compiled_steps`): ``reset_index`` and ``step_index`` rule for rule,
+drawing from a copy of the task's own stream (:mod:`capframe.lockstep.mt`) where they call
+``self._rng.random()``.
+
+A copy's state is ``int64[6]``: cell, door bits, distance, t, has fast, has open. The
+tables (``ints``): the move table ``(cell, doors, action) -> (cell, moved)`` flattened,
+then the adjacent doors per cell; the parameters (``floats``): see :func:`tables`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from capframe.lockstep.mt import uniform
+from capframe_plugins.tasks import navigation as nav
+
+N_CELLS = nav.WIDTH * nav.HEIGHT
+_ADJ = N_CELLS * 4 * 8 * 2  # where the adjacency table starts in ``ints``
+
+
+def tables(task) -> tuple[np.ndarray, np.ndarray]:
+    """``(ints, floats)`` of ``task`` (its parameters, its map)."""
+    p = task.params
+    moves = np.array(task._moves, dtype=np.int64).reshape(-1)
+    ints = np.concatenate([moves, np.array(task._adjacent, dtype=np.int64)])
+    q = [s for s, _ in task._shift] + [2.0] * (3 - len(task._shift))  # 2.0: never reached
+    floats = np.array([p.max_steps, p.door_open_p, p.slow_step_p, p.refuse_p, p.step_reward,
+                       p.goal_reward, p.distance_penalty, task._goal, len(task._shift),
+                       *q], dtype=np.float64)
+    return ints, floats
+
+
+def initial_state(task, combination: int) -> np.ndarray:
+    space = task.capability_space
+    return np.array([0, 0, 0, 0, combination >> space.names.index("fast") & 1,
+                     combination >> space.names.index("open") & 1], dtype=np.int64)
+
+
+@njit(cache=True)
+def _index(st, floats, u) -> int:
+    d = st[2]
+    shift = 0
+    for j in range(int(floats[8])):  # the perception bands, as NavigationTask._bucket
+        q = floats[9 + j]
+        if u >= q:
+            shift = j + 1
+        elif u < 1.0 - q:
+            shift = -(j + 1)
+        else:
+            break
+    d += shift
+    d = 0 if d < 0 else (2 if d > 2 else d)
+    return (st[0] * 3 + d) * 4 + st[1]
+
+
+@njit(cache=True)
+def reset(st, ints, floats, mt) -> int:
+    st[0] = nav.START[1] * nav.WIDTH + nav.START[0]
+    first = uniform(mt) < floats[1]
+    second = uniform(mt) < floats[1]
+    st[1] = (1 if first else 0) | ((1 if second else 0) << 1)
+    st[2] = 0
+    st[3] = 0
+    return _index(st, floats, uniform(mt))
+
+
+@njit(cache=True)
+def step(st, ints, floats, action, mt):
+    reward = floats[4]
+    cell, doors, dist = st[0], st[1], st[2]
+    moved = 0
+    if action == 8:
+        closed = ints[_ADJ + cell] & ~doors
+        if closed and st[5] and uniform(mt) >= floats[3]:
+            doors |= closed
+    else:
+        at = ((cell * 4 + doors) * 8 + action) * 2
+        cell, moved = ints[at], ints[at + 1]
+    if st[4] and uniform(mt) >= floats[2]:
+        dist = 0
+    else:
+        dist = dist + moved - 1
+        if dist < 0:
+            dist = 0
+    if dist > 1:
+        reward += floats[6]
+        dist = 0
+    t = st[3] + 1
+    terminated = cell == int(floats[7])
+    if terminated:
+        reward += floats[5]
+    truncated = (not terminated) and t >= floats[0]
+    st[0], st[1], st[2], st[3] = cell, doors, dist, t
+    return _index(st, floats, uniform(mt)), reward, terminated, truncated
+
+
+def compiled(task):
+    """``task``'s compiled path: what :mod:`capframe.lockstep.compiled` needs."""
+    from types import SimpleNamespace
+
+    ints, floats = tables(task)
+    return SimpleNamespace(reset=reset, step=step, ints=ints, floats=floats,
+                           max_steps=task.params.max_steps,
+                           initial_state=lambda c: initial_state(task, c))
