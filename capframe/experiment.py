@@ -297,9 +297,9 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
             rd.check_same_run(digest, None)
         log(f"this run: {size.describe()}")
         n_combos = len(combinations(cfg, space))
-        lockstep = choose_engine(  # before pre-training: a config it refuses stops here
+        engine = choose_engine(  # before pre-training: a config it refuses stops here
             cfg, make_person(cfg, combinations(cfg, space)[0]),
-            cfg.experiment.trials * n_combos * len(cfg.experiment.agents), workers, log)
+            cfg.experiment.trials * n_combos * len(cfg.experiment.agents), log)
         t0 = time.perf_counter()
         bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log)
         bank_digest = sha256_file(bank_file)
@@ -316,14 +316,14 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
         log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
             f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
-        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log, lockstep)
+        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log, engine)
         done.update(kept)
         t_online = time.perf_counter() - t1
         summary, files, t_plots = _results(cfg, rd, bank, done, plots)
         wall = time.perf_counter() - t_start
         summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
                                   "online": round(t_online, 2), "plots": t_plots,
-                                  "workers": workers}
+                                  "workers": workers, "engine": engine}
         rd.assemble({**files,
                      "summary.json": json.dumps(summary, indent=2).encode(),
                      "manifest.json": json.dumps(manifest(cfg, bank, workers, digest),
@@ -387,12 +387,17 @@ def _lockstep_chunk(chunk):
 
 
 def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, ident: dict,
-              t1: float, log, lockstep: bool = False) -> dict:
-    """Run the jobs (``lockstep``: in chunks stepped together); ``(trial, combo) ->
-    (results, contribution rows)``."""
+              t1: float, log, engine: str = "loop") -> dict:
+    """Run the jobs (lock-step: in chunks stepped together; compiled: here, on ``workers``
+    threads); ``(trial, combo) -> (results, contribution rows)``."""
     done = {}
     step = max(1, len(jobs) // 10)
-    if lockstep:
+    if engine == "compiled":
+        _init_worker(cfg, bank_file, ident)
+        parts = chunks(jobs, len(cfg.experiment.agents), 1)
+        results = (job for chunk in parts
+                   for job in lockstep_job(chunk, _WORKER, "compiled", workers))
+    elif engine == "lockstep":
         parts = chunks(jobs, len(cfg.experiment.agents), workers)
         results = map_jobs(_lockstep_chunk, parts, min(workers, len(parts)), _init_worker,
                            (cfg, bank_file, ident))

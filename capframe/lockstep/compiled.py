@@ -61,10 +61,30 @@ def _session_tuple(cfg, template, bank, q0, n_states):
     return se, _outcome_tuple(outcome), _policy_tuple(policy, b.n_comb), info
 
 
-def run_compiled(cfg, bank, jobs, make_person, make_session) -> dict:
-    """As :func:`capframe.lockstep.engine.run_lockstep`, compiled."""
+def _in_threads(kernel, per_run, shared, outs, path, threads: int) -> None:
+    """The runs split over ``threads`` (the kernel releases the GIL), each its own slice."""
+    import threading
+
+    n = len(per_run[0])
+    bounds = np.linspace(0, n, min(threads, n) + 1).astype(int)
+    jobs = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        run = [a[lo:hi] for a in per_run]
+        mine = [a[lo:hi] for a in outs]
+        args = (*run[:4], *shared, *mine)
+        fn = kernel.runner(args)
+        jobs.append(threading.Thread(target=fn, args=(*args, path.reset, path.step)))
+    for t in jobs:
+        t.start()
+    for t in jobs:
+        t.join()
+
+
+def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -> dict:
+    """As :func:`capframe.lockstep.engine.run_lockstep`, compiled, on ``threads``
+    threads."""
     from capframe.lockstep import kernel
-    from capframe.lockstep.mt import state_of, uniform
+    from capframe.lockstep.mt import state_of
 
     agents = [AGENTS.index(a) for a in cfg.experiment.agents]
     ident = [(t, c, a) for t, c in jobs for a in agents]
@@ -96,10 +116,12 @@ def run_compiled(cfg, bank, jobs, make_person, make_session) -> dict:
     rec_m[:, 0] = se[12]
     n_rec = np.ones(n, np.int64)
     finals = np.zeros((n, 2), np.int64)
-    kernel.run_all(np.array([a for _, _, a in ident], np.int64), states, env_mts, ag_mts, q0,
-                   ag, (path.ints, path.floats), o, pol, se, np.ascontiguousarray(bank.tabular),
-                   np.ascontiguousarray(info, float), returns, rec_n, rec_m, n_rec, finals,
-                   path.reset, path.step, uniform)
+    kinds = np.array([a for _, _, a in ident], np.int64)
+    shared = (q0, ag, (path.ints, path.floats), o, pol, se,
+              np.ascontiguousarray(bank.tabular), np.ascontiguousarray(info, float))
+    per_run = (kinds, states, env_mts, ag_mts)
+    outs = (returns, rec_n, rec_m, n_rec, finals)
+    _in_threads(kernel, per_run, shared, outs, path, threads)
     out: dict = {}
     for i, (trial, combo, agent) in enumerate(ident):
         est = []

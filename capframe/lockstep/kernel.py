@@ -14,10 +14,34 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange, types
+from numba import njit, types
 from numba.typed import Dict
 
 from capframe.lockstep.fsum import fsum
+from capframe.lockstep.mt import uniform
+
+RESET_SIGNATURE = types.int64(types.int64[::1], types.int64[::1], types.float64[::1],
+                              types.uint32[::1])
+"""A task's compiled ``reset(state, ints, floats, stream) -> state index``."""
+STEP_SIGNATURE = types.Tuple((types.int64, types.float64, types.boolean, types.boolean))(
+    types.int64[::1], types.int64[::1], types.float64[::1], types.int64, types.uint32[::1])
+"""A task's compiled ``step(state, ints, floats, action, stream) -> (state index, reward,
+terminated, truncated)``."""
+
+_RUNNERS: dict = {}
+
+
+def runner(args):
+    """:func:`run_all` compiled for ``args`` (all but ``reset`` and ``step``): cached on
+    disk, and per process here."""
+    import numba
+
+    sig = types.void(*(numba.typeof(a) for a in args), types.FunctionType(RESET_SIGNATURE),
+                     types.FunctionType(STEP_SIGNATURE))
+    fn = _RUNNERS.get(sig)
+    if fn is None:
+        fn = _RUNNERS[sig] = njit(sig, cache=True, nogil=True)(run_all)
+    return fn
 
 
 @njit(cache=True)
@@ -44,7 +68,7 @@ def _uniform(u, enabled) -> int:
 
 
 @njit(cache=True)
-def _probe(s, enabled, marg, req, info, mt, uniform) -> int:
+def _probe(s, enabled, marg, req, info, mt) -> int:
     """``capframe.agent._probe`` (no validity): -1 where no masked action is worth it."""
     n_a, k = req.shape
     top = -1.0
@@ -196,7 +220,7 @@ def _policy(acc, s, a, enabled, last, pol, req) -> None:
 
 
 @njit(cache=True)
-def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt, uniform) -> int:
+def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt) -> int:
     """An exploratory action: probe, advice (``rlc-kexp``), else uniform (``ctr``: probes
     and advice taken, updated)."""
     probe, probe_decay, advice, advice_decay = ag[3], ag[4], ag[5], ag[6]
@@ -206,7 +230,7 @@ def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt, unifor
         for b in range(n_a):
             n_on += enabled[b]
         if n_on < n_a and uniform(mt) * (1.0 + ctr[0] / probe_decay) < probe:
-            a = _probe(s, enabled, marg, req, info, mt, uniform)
+            a = _probe(s, enabled, marg, req, info, mt)
             if a < 0:
                 return _uniform(uniform(mt), enabled)
             ctr[0] += 1
@@ -274,7 +298,7 @@ def _observe(sv, s, a, explored, enabled_then, s2, r, term, o, pol, se):
 
 @njit(cache=True)
 def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se, bank_q,
-             info, rec, reset, step, uniform) -> float:
+             info, rec, reset, step) -> float:
     """One episode of one run (``rollout``'s loop body); its return."""
     ints, floats = task
     rec_n, rec_m, n_rec = rec
@@ -286,7 +310,7 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
         explored = uniform(ag_mt) < eps
         if explored:
             a = _explore(s, kind, enabled, bank_q, cnt[3], marg, se[6], info, ctr, ag,
-                         ag_mt, uniform)
+                         ag_mt)
         else:
             a = _greedy(q[s], enabled)
         then = enabled.copy() if kind > 0 else enabled
@@ -305,14 +329,16 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
         s = s2
 
 
-@njit(cache=True, parallel=True)
 def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, info,
-            returns, rec_n, rec_m, n_rec, finals, reset, step, uniform):
+            returns, rec_n, rec_m, n_rec, finals, reset, step):
     """Every run (one per ``kinds`` entry) to its last episode: ``returns[run, episode]``,
-    the records ``rec_n``/``rec_m`` (``n_rec`` each) and ``finals`` (pair count, updates)."""
+    the records ``rec_n``/``rec_m`` (``n_rec`` each) and ``finals`` (pair count, updates).
+    Compiled by :func:`runner` for the argument types at hand (``reset`` and ``step`` as
+    first-class functions of :data:`RESET_SIGNATURE` / :data:`STEP_SIGNATURE`, so that the
+    compiled code is cached on disk whatever task it runs)."""
     n_runs, episodes = returns.shape
     n_comb = se[5].shape[0]
-    for run in prange(n_runs):
+    for run in range(n_runs):
         kind = kinds[run]
         q = q0.copy()
         st = states[run].copy()
@@ -329,7 +355,7 @@ def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, in
             eps = ag[0] if ag[1] < 0.0 else ag[0] + min(1.0, ep / ag[2]) * (ag[1] - ag[0])
             returns[run, ep] = _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag,
                                         task, o, pol, se, bank_q, info, (rec_n, rec_m, n_rec),
-                                        reset, step, uniform)
+                                        reset, step)
         finals[run, 0], finals[run, 1] = sv[5][0], sv[5][4]
         finals_m = sv[3]
         for j in range(len(finals_m)):

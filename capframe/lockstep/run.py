@@ -7,10 +7,11 @@ from capframe.errors import ConfigError
 from capframe.rundir import write_part
 from capframe.workers import uninterrupted
 
-AUTO_RUNS_PER_WORKER = 48
-"""``engine = "auto"`` takes the lock-step engine from this many runs (trials x persons x
-agents) per worker: below it the loop engine is faster (benchmarks/bench_lockstep.py: a
-lock-step iteration costs about the same for 10 runs as for 400)."""
+AUTO_RUNS = 96
+"""``engine = "auto"`` takes a lock-step engine from this many runs (trials x persons x
+agents) on: below it the loop engine is faster (benchmarks/bench_lockstep.py: a numpy
+lock-step iteration costs about the same for 10 runs as for 400, and the compiled engine
+pays seconds to load). A fixed number, so that the engine never depends on the workers."""
 
 CHUNK_RUNS = 1200
 """Runs stepped together at most; a larger experiment is split into chunks of this size
@@ -66,48 +67,57 @@ def engine_problems(cfg, task) -> list[str]:
     return problems
 
 
-def choose_engine(cfg, task, n_runs: int, workers: int, log) -> bool:
-    """Whether to run lock-step: ``engine = "lockstep"`` (a ConfigError listing what it
-    does not cover), ``"loop"``, or ``"auto"`` (said in one line either way)."""
+def choose_engine(cfg, task, n_runs: int, log) -> str:
+    """``"loop"``, ``"lockstep"`` (numpy) or ``"compiled"`` (numba, where installed and the
+    task has a compiled path): ``engine = "lockstep"`` on a config it does not cover is a
+    ConfigError listing why; ``"auto"`` takes lock-step from :data:`AUTO_RUNS` runs on, and
+    says which engine it took and why in one line. Never depends on the workers."""
+    from capframe.lockstep.compiled import available
+
     engine = cfg.experiment.engine
     if engine == "loop":
-        return False
+        return "loop"
     problems = engine_problems(cfg, task)
     if engine == "lockstep":
         if problems:
             raise ConfigError("experiment.engine = \"lockstep\" does not cover this config:\n"
                               + "\n".join(f"  - {p}" for p in problems)
                               + "\n(use engine = \"auto\" or \"loop\")")
-        return True
-    if problems:
+    elif problems:
         log(f"engine: loop ({problems[0]})")
-        return False
-    if n_runs < AUTO_RUNS_PER_WORKER * workers:
-        log(f"engine: loop ({n_runs} runs; lock-step pays from "
-            f"{AUTO_RUNS_PER_WORKER * workers} on {workers} worker(s))")
-        return False
-    log(f"engine: lock-step ({n_runs} runs together)")
-    return True
+        return "loop"
+    elif n_runs < AUTO_RUNS:
+        log(f"engine: loop ({n_runs} runs; lock-step pays from {AUTO_RUNS})")
+        return "loop"
+    kind = "compiled" if available(task) else "lockstep"
+    log(f"engine: {'compiled lock-step' if kind == 'compiled' else 'lock-step'} "
+        f"({n_runs} runs together)")
+    return kind
 
 
 def chunks(jobs: list, n_agents: int, workers: int) -> list[list]:
-    """The jobs in chunks: at most :data:`CHUNK_RUNS` runs each, and no more chunks than
-    needed to fill ``workers`` with at least ``AUTO_RUNS_PER_WORKER`` runs each."""
+    """The jobs in chunks of at most :data:`CHUNK_RUNS` runs, no more chunks than needed
+    to give each of ``workers`` at least ``AUTO_RUNS / 2`` runs."""
     per = max(1, CHUNK_RUNS // n_agents)
-    fill = max(1, min(workers, len(jobs) * n_agents // AUTO_RUNS_PER_WORKER))
+    fill = max(1, min(workers, len(jobs) * n_agents * 2 // AUTO_RUNS))
     size = min(per, -(-len(jobs) // fill))
     return [jobs[i:i + size] for i in range(0, len(jobs), size)]
 
 
-def lockstep_job(chunk, worker: dict):
-    """Run one chunk of ``(trial, combo, part)`` jobs in lock-step and write each job's
-    part: ``[(trial, combo, results, None)]`` as the loop engine's jobs return."""
+def lockstep_job(chunk, worker: dict, kind: str = "lockstep", threads: int = 1):
+    """Run one chunk of ``(trial, combo, part)`` jobs in lock-step (``kind``: numpy or
+    ``compiled``) and write each job's part: ``[(trial, combo, results, None)]`` as the
+    loop engine's jobs return."""
     from capframe import experiment as ex
+    from capframe.lockstep.compiled import run_compiled
     from capframe.lockstep.engine import run_lockstep
 
     cfg, bank = worker["cfg"], worker["bank"]
-    results = run_lockstep(cfg, bank, [(t, c) for t, c, _ in chunk], ex.make_person,
-                           ex.make_session)
+    todo = [(t, c) for t, c, _ in chunk]
+    if kind == "compiled":
+        results = run_compiled(cfg, bank, todo, ex.make_person, ex.make_session, threads)
+    else:
+        results = run_lockstep(cfg, bank, todo, ex.make_person, ex.make_session)
     out = []
     for trial, combo, part in chunk:
         res = results[(trial, combo)]

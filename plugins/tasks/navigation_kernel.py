@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from capframe.lockstep.kernel import RESET_SIGNATURE, STEP_SIGNATURE
 from capframe.lockstep.mt import uniform
 from capframe_plugins.tasks import navigation as nav
 
@@ -55,7 +56,7 @@ def _index(st, floats, u) -> int:
     return (st[0] * 3 + d) * 4 + st[1]
 
 
-@njit(cache=True)
+@njit(RESET_SIGNATURE, cache=True)
 def reset(st, ints, floats, mt) -> int:
     st[0] = nav.START[1] * nav.WIDTH + nav.START[0]
     first = uniform(mt) < floats[1]
@@ -66,7 +67,7 @@ def reset(st, ints, floats, mt) -> int:
     return _index(st, floats, uniform(mt))
 
 
-@njit(cache=True)
+@njit(STEP_SIGNATURE, cache=True)
 def step(st, ints, floats, action, mt):
     reward = floats[4]
     cell, doors, dist = st[0], st[1], st[2]

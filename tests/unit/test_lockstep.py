@@ -3,6 +3,7 @@ lock-step path, and the configs it covers or refuses."""
 
 from __future__ import annotations
 
+import importlib.util
 import random
 
 import attrs
@@ -103,8 +104,20 @@ def _toml(text):
     return tomllib.loads(text)
 
 
-def _compare(cfg, bank, jobs):
-    lock = run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+ENGINES = ["numpy", pytest.param("compiled", marks=pytest.mark.skipif(
+    importlib.util.find_spec("numba") is None, reason="numba is not installed"))]
+
+
+def _run(engine, cfg, bank, jobs):
+    if engine == "compiled":
+        from capframe.lockstep.compiled import run_compiled
+
+        return run_compiled(cfg, bank, jobs, ex.make_person, ex.make_session, threads=2)
+    return run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+
+
+def _compare(cfg, bank, jobs, engine="numpy"):
+    lock = _run(engine, cfg, bank, jobs)
     worst = 0.0
     for job in jobs:
         loop = ex.run_job(cfg, bank, *job)
@@ -117,23 +130,26 @@ def _compare(cfg, bank, jobs):
     return worst
 
 
-def test_lock_step_runs_are_the_loop_engines_runs(small):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_lock_step_runs_are_the_loop_engines_runs(small, engine):
     cfg, bank = small
     jobs = [(t, c) for t in range(2) for c in range(4)]
-    assert _compare(cfg, bank, jobs) < 1e-9
+    assert _compare(cfg, bank, jobs, engine) < 1e-9
 
 
-def test_the_paper_estimator_in_lock_step_is_the_loop_engines(small):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_paper_estimator_in_lock_step_is_the_loop_engines(small, engine):
     cfg, bank = small
     data = _toml(SMALL)
     data["evidence"] = [{"name": "policy", "variant": "paper", "repeats": "every"}]
     data["agent"] = {"probe": 0.0, "batch_length": 4}
     data["experiment"]["record_every"] = 3
     paper = load_config_data(data)
-    assert _compare(paper, bank, [(0, c) for c in range(4)]) < 1e-9
+    assert _compare(paper, bank, [(0, c) for c in range(4)], engine) < 1e-9
 
 
-def test_a_deterministic_case_is_the_same_trajectory(small):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_deterministic_case_is_the_same_trajectory(small, engine):
     """epsilon 0 and a task without chance: the same returns bit for bit (``_compare``);
     the posteriors differ only by rounding (numpy's log and sums against ``math``'s)."""
     _, bank = small
@@ -141,15 +157,16 @@ def test_a_deterministic_case_is_the_same_trajectory(small):
     data["agent"] = {"epsilon": 0.0}
     data["task"].update(door_open_p=0.0, slow_step_p=0.0, refuse_p=0.0, distance_noise=0.0)
     cfg = load_config_data(data)
-    assert _compare(cfg, bank, [(0, c) for c in range(4)]) < 1e-12
+    assert _compare(cfg, bank, [(0, c) for c in range(4)], engine) < 1e-12
 
 
-def test_chunks_do_not_change_a_run(small):
+@pytest.mark.parametrize("engine", ENGINES)
+def test_chunks_do_not_change_a_run(small, engine):
     cfg, bank = small
     jobs = [(t, c) for t in range(2) for c in range(4)]
-    whole = run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+    whole = _run(engine, cfg, bank, jobs)
     for part in (jobs[:3], jobs[3:]):
-        alone = run_lockstep(cfg, bank, part, ex.make_person, ex.make_session)
+        alone = _run(engine, cfg, bank, part)
         for job in part:
             assert alone[job] == whole[job]
 
@@ -161,6 +178,7 @@ def test_chunks_cover_every_job_once_and_fill_the_workers():
         assert [j for p in parts for j in p] == jobs
         assert max(len(p) for p in parts) * 3 <= 1200
         assert len(parts) <= max(1, workers)
+    assert len(chunks(list(range(1000)), 3, 1)) == 3  # 1,200 runs at most in one
 
 
 def test_uncovered_configs_are_named_and_refused_or_run_by_the_loop(small):
@@ -173,17 +191,19 @@ def test_uncovered_configs_are_named_and_refused_or_run_by_the_loop(small):
     assert any("'vision'" in p for p in problems)
     assert any("changes" in p for p in problems)
     said = []
-    assert choose_engine(cfg, task, 10_000, 1, said.append) is False
+    assert choose_engine(cfg, task, 10_000, said.append) == "loop"
     assert said and said[0].startswith("engine: loop (")
     data["experiment"]["engine"] = "lockstep"
     with pytest.raises(ConfigError, match="does not cover this config"):
-        choose_engine(load_config_data(data), task, 10_000, 1, said.append)
+        choose_engine(load_config_data(data), task, 10_000, said.append)
 
 
 def test_auto_takes_lock_step_only_where_it_pays(small):
     cfg, _ = small
     task = ex.make_person(cfg, 0)
     said = []
-    assert choose_engine(cfg, task, 24, 2, said.append) is False
-    assert choose_engine(cfg, task, 360, 2, said.append) is True
-    assert said[-1] == "engine: lock-step (360 runs together)"
+    assert choose_engine(cfg, task, 24, said.append) == "loop"
+    compiled = importlib.util.find_spec("numba") is not None
+    assert choose_engine(cfg, task, 360, said.append) == ("compiled" if compiled
+                                                          else "lockstep")
+    assert said[-1].endswith("lock-step (360 runs together)")
