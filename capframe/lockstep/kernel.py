@@ -44,7 +44,7 @@ def runner(args):
     return fn
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _greedy(row, enabled) -> int:
     best, value = -1, 0.0
     for a in range(len(row)):
@@ -53,7 +53,7 @@ def _greedy(row, enabled) -> int:
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _uniform(u, enabled) -> int:
     n = 0
     for a in range(len(enabled)):
@@ -149,6 +149,19 @@ def _update(logp, ll, h, stationary, bits, threshold, req, marg, enabled) -> int
 
 
 @njit(cache=True)
+def _find(sorted_values, value) -> int:
+    """``np.searchsorted(sorted_values, value)`` (left), without numba's array wrapping."""
+    lo, hi = 0, len(sorted_values)
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if sorted_values[mid] < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
 def _outcome(acc, s, a, s2, r, t, o, seen, seen_sa, novel) -> None:
     """The outcome source's term of one step added to ``acc`` (``OutcomeEvidence``)."""
     (kind, n_codes, codes, counts, pools, totals, has, novel_pool, rewards, alpha, lapse,
@@ -162,11 +175,11 @@ def _outcome(acc, s, a, s2, r, t, o, seen, seen_sa, novel) -> None:
     elif kind == 1:
         code = s2 * 2 + (1 if t else 0)
     else:
-        j = min(np.searchsorted(rewards, r), max(0, len(rewards) - 1))
+        j = min(_find(rewards, r), max(0, len(rewards) - 1))
         known = len(rewards) > 0 and rewards[j] == r
         code = (s2 * 2 + (1 if t else 0)) * len(rewards) + j
     full = sa * n_codes + code
-    col = min(np.searchsorted(codes, full), len(codes) - 1)
+    col = min(_find(codes, full), len(codes) - 1)
     hit = known and codes[col] == full
     if hit:
         pool, n_o = pools[col], seen[col]
@@ -186,7 +199,7 @@ def _outcome(acc, s, a, s2, r, t, o, seen, seen_sa, novel) -> None:
         seen_sa[sa] = n + 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _policy(acc, s, a, enabled, last, pol, req) -> None:
     """The policy source's term of one greedy pair added to ``acc``."""
     mode, table, q, q0, temperature, mixture = pol
@@ -258,7 +271,7 @@ def _flush(sv, acc, seen, logp, marg, enabled, se) -> int:
     return _update(logp, total, se[3], se[4], se[5], se[2], se[6], marg, enabled)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _record(rec_n, rec_m, n_rec, n_ev, marg):
     """``_Estimation``: of consecutive records with the same pair count, the latest."""
     if rec_n[n_rec - 1] == n_ev:
@@ -268,10 +281,10 @@ def _record(rec_n, rec_m, n_rec, n_ev, marg):
     return n_rec + 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _observe(sv, s, a, explored, enabled_then, s2, r, term, o, pol, se):
     """One step into the run's session; True when its posterior was updated."""
-    (acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last) = sv
+    (acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last, _) = sv
     l, observe_all, reads_all, kinds = se[0], se[1], se[9], se[10]
     if explored and not observe_all:
         return False
@@ -313,7 +326,9 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
                          ag_mt)
         else:
             a = _greedy(q[s], enabled)
-        then = enabled.copy() if kind > 0 else enabled
+        then = sv[10]
+        if kind > 0:
+            then[:] = enabled  # the mask at choice time
         s2, r, term, trunc = step(st, ints, floats, a, env_mt)
         g += r
         if kind > 0 and _observe(sv, s, a, explored, then, s2, r, term, o, pol, se):
@@ -349,7 +364,7 @@ def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, in
               se[12].copy(), se[13].copy() if kind > 0 else np.ones(q0.shape[1], np.bool_),
               np.array([0, 0, 0, se[14], 0], dtype=np.int64), np.zeros(o[2].shape[0]),
               np.zeros(q0.shape[0] * q0.shape[1]), novel,
-              np.full(q0.shape[0], -1, dtype=np.int64))
+              np.full(q0.shape[0], -1, dtype=np.int64), np.ones(q0.shape[1], np.bool_))
         ctr = np.zeros(2)
         for ep in range(episodes):
             eps = ag[0] if ag[1] < 0.0 else ag[0] + min(1.0, ep / ag[2]) * (ag[1] - ag[0])

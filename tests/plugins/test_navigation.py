@@ -634,7 +634,8 @@ def test_check_task_on_registered_navigation():
     spec = capframe.get_registry().get("task", "navigation")
     assert spec.gym_id == "capframe/Navigation-v0"
     report = check_task(spec, n_steps=1000)
-    assert len(report) == 9  # eight checks and the cue checks (navigation has cues)
+    assert len(report) == 10  # eight checks, the cue check and the lock-step path check
+    assert any("lock-step" in line for line in report)
     assert any("discretize" in line for line in report)
 
 
