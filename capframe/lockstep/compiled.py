@@ -88,13 +88,16 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
 
     agents = [AGENTS.index(a) for a in cfg.experiment.agents]
     ident = [(t, c, a) for t, c in jobs for a in agents]
-    tasks = []
-    for trial, combo, _ in ident:
-        task = make_person(cfg, combo)
+    persons: dict = {}  # one task per person, seeded per run as run_job seeds its own
+    env_mts = np.empty((len(ident), 625), np.uint32)
+    for i, (trial, combo, _) in enumerate(ident):
+        task = persons.get(combo)
+        if task is None:
+            task = persons[combo] = make_person(cfg, combo)
         task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.ENVIRONMENT, trial, combo))
-        tasks.append(task)
+        env_mts[i] = state_of(task._rng)
+    tasks = [persons[c] for _, c, _ in ident]
     path = tasks[0].compiled_steps()
-    env_mts = np.stack([state_of(t._rng) for t in tasks])
     ag_mts = np.stack([state_of(seeding.python_rng(cfg.seed, seeding.AGENT, t, c, a))
                        for t, c, a in ident])
     states = np.stack([path.initial_state(c) for _, c, _ in ident])
@@ -126,7 +129,8 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
     for i, (trial, combo, agent) in enumerate(ident):
         est = []
         if agent > 0:
-            est = [(int(rec_n[i, j]), tuple(rec_m[i, j].tolist())) for j in range(n_rec[i])]
+            k = n_rec[i]
+            est = list(zip(rec_n[i, :k].tolist(), map(tuple, rec_m[i, :k].tolist())))
             n_ev, updates = int(finals[i, 0]), int(finals[i, 1])
             if updates and est[-1][0] != n_ev and updates % se[7]:
                 est.append((n_ev, tuple(rec_m[i, -1].tolist())))
