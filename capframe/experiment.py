@@ -26,6 +26,8 @@ from capframe.bank import PolicyBank
 from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
+from capframe.lockstep.compiled import available as compiled_available
+from capframe.lockstep.compiled import pretrain_compiled
 from capframe.lockstep.run import choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
                              RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, read_part,
@@ -119,7 +121,12 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     rand_eps = p.random_episodes or p.episodes * n
     jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
-    done = _map(_pretrain_job, jobs, workers)
+    if cfg.experiment.engine != "loop" and cfg.learner.name == "tabular-q" and \
+            compiled_available(probe):  # the same tables and counts, compiled
+        done = pretrain_compiled(cfg, jobs, make_task, make_learner,
+                                 workers or os.cpu_count() or 1)
+    else:
+        done = _map(_pretrain_job, jobs, workers)
     results = {combo: state for combo, state, _ in done}
     outcomes = OutcomeCounts(n)
     for combo, _, counts in sorted(done, key=lambda d: n if d[0] is None else d[0]):

@@ -136,3 +136,55 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
                 est.append((n_ev, tuple(rec_m[i, -1].tolist())))
         out.setdefault((trial, combo), {})[AGENTS[agent]] = (returns[i].tolist(), est)
     return out
+
+
+def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> list:
+    """:func:`capframe.experiment._pretrain_job` for every ``(cfg, combo, episodes)`` job,
+    compiled, the policies on ``threads`` threads: ``[(combo, state_dict, counts)]``, the
+    same tables and counts as the loop."""
+    import threading
+
+    from capframe.lockstep import kernel
+    from capframe.lockstep.mt import state_of
+    from capframe.outcomes import OutcomeCounts
+
+    p = cfg.pretrain
+    n = make_task(cfg).capability_space.n_combinations
+    todo = []
+    for _, combo, episodes in jobs:
+        task = make_task(cfg, capabilities=combo)
+        slot = n if combo is None else combo
+        task.reset_index(seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, slot, 0))
+        path = task.compiled_steps()
+        st = path.initial_state(combo)
+        if combo is None:
+            st[0] = task.combination  # the person of the seeded reset
+        learner = make_learner(cfg, task)
+        q = np.ascontiguousarray(learner.table)
+        args = (st, path.ints, path.floats, state_of(task._rng),
+                state_of(seeding.python_rng(cfg.seed, seeding.PRETRAIN, slot, 1)), q,
+                np.zeros(q.shape[0], np.int64),
+                (float(episodes), p.epsilon_start, p.epsilon_end, learner.alpha,
+                 learner.gamma))
+        todo.append((combo, learner, args, kernel.pretrainer(args), path))
+    found: dict = {}
+
+    def work(i, fn, args, path):
+        found[i] = fn(*args, path.reset, path.step)
+
+    workers = [threading.Thread(target=work, args=(i, fn, args, path))
+               for i, (_, _, args, fn, path) in enumerate(todo)]
+    for i in range(0, len(workers), max(1, threads)):
+        batch = workers[i:i + max(1, threads)]
+        for w in batch:
+            w.start()
+        for w in batch:
+            w.join()
+    out = []
+    for i, (combo, learner, args, _, _) in enumerate(todo):
+        keys, rewards, n_seen = found[i]
+        counts = OutcomeCounts(n)
+        counts.counts = {(c, s, a, s2, r, bool(t)): k for (c, s, a, s2, t), r, k in
+                         zip(keys.tolist(), rewards.tolist(), n_seen.tolist())}
+        out.append((combo, {"q": args[5], "visits": args[6]}, counts))
+    return out

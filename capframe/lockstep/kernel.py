@@ -375,3 +375,65 @@ def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, in
         finals_m = sv[3]
         for j in range(len(finals_m)):
             rec_m[run, rec_m.shape[1] - 1, j] = finals_m[j]
+
+
+_KEY = types.Tuple((types.int64, types.int64, types.int64, types.int64, types.float64,
+                    types.boolean))
+"""A transition count's key: combination, s, a, s', reward, terminated."""
+
+
+def pretrain_one(st, ints, floats, env_mt, ag_mt, q, visits, schedule, reset, step):
+    """Pre-training of one policy (:func:`capframe.agent.pretrain_policy` on a
+    :class:`~capframe.outcomes.RecordingTask`): ``schedule = (episodes, epsilon_start,
+    epsilon_end, alpha, gamma)``; ``q`` and ``visits`` are updated in place. Returns the
+    transition counts as ``(keys (n, 5): c, s, a, s', terminated; rewards; counts)``.
+    Compiled by :func:`pretrainer`."""
+    episodes, e0, e1, alpha, gamma = schedule
+    n_a = q.shape[1]
+    every = np.ones(n_a, np.bool_)
+    counts = Dict.empty(key_type=_KEY, value_type=types.int64)
+    for ep in range(int(episodes)):
+        eps = e0 + (e1 - e0) * (ep / max(1, int(episodes) - 1))
+        s = reset(st, ints, floats, env_mt)
+        while True:
+            if uniform(ag_mt) < eps:
+                a = int(uniform(ag_mt) * n_a)
+            else:
+                a = _greedy(q[s], every)
+            s2, r, term, trunc = step(st, ints, floats, a, env_mt)
+            key = (st[0], s, a, s2, r, term)
+            counts[key] = counts.get(key, 0) + 1
+            if term:
+                target = r
+            else:
+                target = r + gamma * q[s2][_greedy(q[s2], every)]
+            q[s, a] += alpha * (target - q[s, a])
+            visits[s] += 1
+            if term or trunc:
+                break
+            s = s2
+    keys = np.empty((len(counts), 5), np.int64)
+    rewards = np.empty(len(counts))
+    n = np.empty(len(counts), np.int64)
+    i = 0
+    for key, value in counts.items():
+        keys[i, 0], keys[i, 1], keys[i, 2], keys[i, 3] = key[0], key[1], key[2], key[3]
+        keys[i, 4] = 1 if key[5] else 0
+        rewards[i], n[i] = key[4], value
+        i += 1
+    return keys, rewards, n
+
+
+_COUNTS = types.Tuple((types.int64[:, ::1], types.float64[::1], types.int64[::1]))
+
+
+def pretrainer(args):
+    """:func:`pretrain_one` compiled for ``args`` (cached as :func:`runner` is)."""
+    import numba
+
+    sig = _COUNTS(*(numba.typeof(a) for a in args), types.FunctionType(RESET_SIGNATURE),
+                  types.FunctionType(STEP_SIGNATURE))
+    fn = _RUNNERS.get(sig)
+    if fn is None:
+        fn = _RUNNERS[sig] = njit(sig, cache=True, nogil=True)(pretrain_one)
+    return fn

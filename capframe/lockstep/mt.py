@@ -49,3 +49,16 @@ def uniform(mt) -> float:
     a = _word(mt) >> np.uint32(5)
     b = _word(mt) >> np.uint32(6)
     return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def randbelow(mt, n: int) -> int:
+    """``random.Random.randrange(n)`` (``_randbelow_with_getrandbits``), for ``n`` below
+    ``2**32``: ``getrandbits(n.bit_length())`` until it is below ``n``."""
+    k = 0
+    while (n >> k) > 0:
+        k += 1
+    while True:
+        r = int(_word(mt) >> np.uint32(32 - k))
+        if r < n:
+            return r
