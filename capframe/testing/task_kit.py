@@ -8,7 +8,8 @@ import numpy as np
 
 from capframe.interfaces import Task
 from capframe.testing.report import Kit, check_pickles, no_global_random, require
-from capframe.testing.vector_kit import check_vector_path
+from capframe.lockstep.compiled import available as compiled_available
+from capframe.testing.vector_kit import check_compiled_path, check_vector_path
 
 
 def _in_range(env, s, after: str) -> None:
@@ -53,14 +54,22 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
         checks.append(("cues: declared, finite or NaN, and asking for them changes no rollout",
                        lambda: _check_cues(spec, probe.capability_space, seed)))
-    if probe.vector_steps([0]) is not None:
-        checks.append(("the lock-step path (vector_steps) agrees with step_index",
-                       lambda: check_vector_path(spec, seed=seed)))
+    if probe.vector_steps([0]) is not None or compiled_available(probe):
+        checks.append(("the lock-step paths agree with step_index",
+                       lambda: _lock_step_paths(spec, probe, seed)))
     checks.append((f"{n_steps} random steps stay finite and in range",
                    lambda: _long_run(env, a_rng, n_steps, seed)))
     for name, fn in checks:
         kit.check(name, fn)
     return kit.finish()
+
+
+def _lock_step_paths(spec, probe, seed: int) -> None:
+    """The numpy lock-step path and, with numba, the compiled one, against step_index."""
+    if probe.vector_steps([0]) is not None:
+        check_vector_path(spec, seed=seed)
+    if compiled_available(probe):
+        check_compiled_path(spec, seed=seed)
 
 
 def _build(spec) -> dict:

@@ -58,3 +58,47 @@ def check_vector_path(spec, n_steps: int = 3000, seed: int = 0, copies_per_perso
                 require(int(fresh[j]) == state[i],
                         f"vector_steps().reset disagrees with reset_index after an episode "
                         f"of copy {i}: {state[i]} against {int(fresh[j])}")
+
+
+def check_compiled_path(spec, n_steps: int = 3000, seed: int = 0, copies_per_person: int = 2
+                        ) -> None:
+    """As :func:`check_vector_path`, for the compiled path (``compiled_steps()``, numba):
+    each copy stepped by its compiled ``reset``/``step`` from a copy of its task's stream,
+    against ``reset_index``/``step_index``; a random person too (the reset draws it)."""
+    from capframe.lockstep.mt import state_of
+
+    probe = spec.factory(spec.params())
+    space = probe.capability_space
+    combos = [c for c in range(space.n_combinations) for _ in range(copies_per_person)]
+    combos.append(None)
+    a_rng = np.random.default_rng(seed)
+    for i, combo in enumerate(combos):
+        task = spec.factory(spec.params(), capabilities=combo)
+        task.reset_index(seed=seed + i)
+        path = task.compiled_steps()
+        require(path is not None, "compiled_steps returned None")
+        st, mt = path.initial_state(combo), state_of(task._rng)
+        who = "a random person" if combo is None else \
+            f"person {space.combination_name(combo)!r}"
+        state = task.reset_index()
+        got = path.reset(st, path.ints, path.floats, mt)
+        require(got == state, f"compiled reset disagrees with reset_index for copy {i} "
+                              f"({who}): {state} against {got}")
+        for t in range(n_steps // len(combos)):
+            a = int(a_rng.integers(probe.action_space.n))
+            want = task.step_index(a)
+            have = path.step(st, path.ints, path.floats, a, mt)
+            have = (int(have[0]), float(have[1]), bool(have[2]), bool(have[3]))
+            require(have == tuple(want),
+                    f"the compiled step disagrees with step_index at step {t}: copy {i} "
+                    f"({who}) in state {state} with action {a} ({probe.action_names[a]}): "
+                    f"step_index gave {tuple(want)}, the compiled path {have}. It must "
+                    "draw (capframe.lockstep.mt.uniform) exactly where step_index calls "
+                    "self._rng.random()")
+            state = want[0]
+            if want[2] or want[3]:
+                state = task.reset_index()
+                got = path.reset(st, path.ints, path.floats, mt)
+                require(got == state and (combo is not None or st[0] == task.combination),
+                        f"compiled reset after an episode of copy {i} ({who}): {state} "
+                        f"against {got}")

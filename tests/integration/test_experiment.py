@@ -278,7 +278,7 @@ def test_cli_check_task_navigation():
     assert result.exit_code == 0, result.output
     ok = [line for line in result.stdout.splitlines() if line.startswith("ok  ")]
     assert len(ok) == 10  # eight checks, the cue check and the lock-step path check
-    assert "ok  the lock-step path (vector_steps) agrees with step_index" in ok
+    assert "ok  the lock-step paths agree with step_index" in ok
 
 
 def test_cli_check_unknown_task_exits_2():

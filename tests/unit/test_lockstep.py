@@ -69,6 +69,49 @@ class _SloppyTask(NavigationTask):
         return _Sloppy(self, combinations)
 
 
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_the_navigation_compiled_path_passes_the_kit():
+    from capframe.testing.vector_kit import check_compiled_path
+
+    check_compiled_path(REG.get("task", "navigation"), n_steps=3000)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_the_kit_catches_a_compiled_path_that_disagrees():
+    from types import SimpleNamespace
+
+    from capframe.testing.vector_kit import check_compiled_path
+
+    class Shifted(NavigationTask):
+        def compiled_steps(self):
+            real = super().compiled_steps()
+            floats = real.floats.copy()
+            floats[3] = 0.5  # refuses ten times as often as the task says
+            return SimpleNamespace(**{**vars(real), "floats": floats})
+
+    spec = attrs.evolve(REG.get("task", "navigation"),
+                        factory=lambda params, capabilities=None: Shifted(capabilities, params))
+    with pytest.raises(ConformanceError, match=r"compiled step disagrees with step_index at "
+                                               r"step \d+: copy \d+ \((person|a random).*"
+                                               r"with action 8 \(open_door\)"):
+        check_compiled_path(spec, n_steps=6000)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_compiled_pre_training_gives_the_loops_bank():
+    from capframe.lockstep.compiled import pretrain_compiled
+
+    cfg = load_config_data(_toml(SMALL))
+    jobs = [(cfg, c, 60) for c in range(4)] + [(cfg, None, 150)]
+    compiled = pretrain_compiled(cfg, jobs, ex.make_task, ex.make_learner, threads=2)
+    for (c1, state1, counts1), job in zip(compiled, jobs):
+        c2, state2, counts2 = ex._pretrain_job(job)
+        assert c1 == c2
+        assert np.array_equal(state1["q"], state2["q"])  # bit for bit
+        assert np.array_equal(state1["visits"], state2["visits"])
+        assert counts1.counts == counts2.counts
+
+
 def test_the_kit_names_the_first_state_and_action_where_a_path_disagrees():
     spec = attrs.evolve(REG.get("task", "navigation"),
                         factory=lambda params, capabilities=None: _SloppyTask(capabilities,
