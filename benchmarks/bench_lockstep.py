@@ -1,11 +1,13 @@
-"""The lock-step engine against the loop engine on the same online runs, side by side.
+"""The lock-step engines against the loop engine on the same online runs, side by side.
 
 Pre-trains one bank for the config (once), then runs the same jobs (``--trials`` trials x
-every person x the config's agents, the config's episodes) with each engine in its own
-child process, one process each (one core: the ratio is per core; ``capframe run`` spreads
-either engine over its workers), one engine after the other, and prints the wall time,
-peak memory (the child's max RSS) and the ratio. It also
-checks that both engines gave the same returns.
+every person x the config's agents, the config's episodes) with each engine (loop, numpy
+lock-step, and with numba the compiled lock-step on one thread) in its own child process,
+one after the other, one core each (the ratio is per core; ``capframe run`` spreads every
+engine over its workers), and prints the wall time, peak memory (the child's max RSS) and
+the ratio. The compiled engine first runs one job to load (or compile) its kernel; that
+time is printed apart. It also checks that every engine gave the same returns, and times
+pre-training both ways (loop and compiled) on the same config.
 
 Run: ``python benchmarks/bench_lockstep.py [CONFIG] [--trials N] [--episodes E]``
 (defaults: configs/navigation.toml, 10 trials, the config's episodes).
@@ -29,14 +31,22 @@ config, bank_file, trials, overrides, engine = sys.argv[1:6]
 cfg = load_config(config, overrides=json.loads(overrides))
 bank = ex.load_bank(cfg, bank_file)
 jobs = [(t, c) for t in range(int(trials)) for c in ex.combinations(cfg, bank.space)]
+load = 0.0
+if engine == "compiled":
+    from capframe.lockstep.compiled import run_compiled
+    t0 = time.perf_counter()
+    run_compiled(cfg, bank, jobs[:1], ex.make_person, ex.make_session)
+    load = time.perf_counter() - t0
 t0 = time.perf_counter()
 if engine == "lockstep":
     out = run_lockstep(cfg, bank, jobs, ex.make_person, ex.make_session)
+elif engine == "compiled":
+    out = run_compiled(cfg, bank, jobs, ex.make_person, ex.make_session)
 else:
     out = {j: ex.run_job(cfg, bank, *j) for j in jobs}
 wall = time.perf_counter() - t0
 returns = {f"{t},{c},{a}": r for (t, c), res in out.items() for a, (r, _) in res.items()}
-print(json.dumps({"wall": wall, "episodes": sum(len(r) for r in returns.values()),
+print(json.dumps({"wall": wall, "load": load, "episodes": sum(len(r) for r in returns.values()),
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "returns": returns}))
 """
@@ -62,17 +72,53 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, overrides=overrides)
     with tempfile.TemporaryDirectory() as tmp:
         bank_file = Path(tmp) / "bank.npz"
+        pre = _pretrain_times(cfg)
         pretrain(cfg).save(bank_file)
-        lock = _child(args, bank_file, "lockstep", overrides)
-        loop = _child(args, bank_file, "loop", overrides)
-    same = lock["returns"] == loop["returns"]
-    runs = len(lock["returns"])
-    print(f"{args.config}: {args.trials} trials, {runs} runs, {lock['episodes']} episodes")
-    for name, r in (("loop", loop), ("lock-step", lock)):
-        print(f"  {name:9s} {r['wall']:8.1f} s   peak {r['peak_mb']:7.0f} MB")
-    print(f"  ratio loop / lock-step: {loop['wall'] / lock['wall']:.1f}x (one core each); "
-          f"same returns in every run: {same}")
+        engines = ["loop", "lockstep"] + (["compiled"] if _has_numba() else [])
+        res = {e: _child(args, bank_file, e, overrides) for e in engines}
+    loop = res["loop"]
+    same = all(r["returns"] == loop["returns"] for r in res.values())
+    print(f"{args.config}: {args.trials} trials, {len(loop['returns'])} runs, "
+          f"{loop['episodes']} episodes")
+    for name, r in res.items():
+        extra = f"   (+{r['load']:.1f} s to load the kernel)" if r["load"] else ""
+        print(f"  {name:9s} {r['wall']:8.1f} s   peak {r['peak_mb']:7.0f} MB   "
+              f"{loop['wall'] / r['wall']:6.1f}x{extra}")
+    print(f"  same returns in every run, every engine: {same}")
+    if pre:
+        print(f"  pre-training: loop {pre[0]:.1f} s, compiled {pre[1]:.1f} s "
+              f"({pre[0] / pre[1]:.1f}x; the same bank: {pre[2]})")
     return 0 if same else 1
+
+
+def _has_numba() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
+
+
+def _pretrain_times(cfg):
+    """Pre-training with the loop and compiled (after a warm-up), and whether the banks'
+    arrays are equal; None without numba."""
+    import time
+
+    import attrs
+    import numpy as np
+
+    from capframe.experiment import pretrain
+
+    if not _has_numba():
+        return None
+    loop_cfg = attrs.evolve(cfg, experiment=attrs.evolve(cfg.experiment, engine="loop"))
+    t0 = time.perf_counter()
+    a = pretrain(loop_cfg, workers=1)
+    t_loop = time.perf_counter() - t0
+    pretrain(attrs.evolve(cfg, pretrain=attrs.evolve(cfg.pretrain, episodes=2)), workers=1)
+    t0 = time.perf_counter()
+    b = pretrain(cfg, workers=1)
+    t_comp = time.perf_counter() - t0
+    same = all(np.array_equal(x.table, y.table) for x, y in zip(a.policies, b.policies))
+    return t_loop, t_comp, same and a.outcomes.counts == b.outcomes.counts
 
 
 if __name__ == "__main__":
