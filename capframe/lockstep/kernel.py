@@ -44,7 +44,7 @@ def runner(args):
     return fn
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _greedy(row, enabled) -> int:
     best, value = -1, 0.0
     for a in range(len(row)):
@@ -53,7 +53,7 @@ def _greedy(row, enabled) -> int:
     return best
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _uniform(u, enabled) -> int:
     n = 0
     for a in range(len(enabled)):
@@ -161,11 +161,13 @@ def _find(sorted_values, value) -> int:
     return lo
 
 
-@njit(cache=True, inline="always")
-def _outcome(acc, s, a, s2, r, t, o, seen, seen_sa, novel) -> None:
-    """The outcome source's term of one step added to ``acc`` (``OutcomeEvidence``)."""
-    (kind, n_codes, codes, counts, pools, totals, has, novel_pool, rewards, alpha, lapse,
-     keep, adapt, n_actions) = o
+@njit(cache=True)
+def _outcome(acc, s, a, s2, r, t, kind, n_codes, codes, counts, pools, totals, has,
+             novel_pool, rewards, alpha, lapse, keep, adapt, n_actions, seen, seen_sa,
+             novel) -> None:
+    """The outcome source's term of one step added to ``acc`` (``OutcomeEvidence``). The
+    tables come one by one, not as a tuple: unpacking a tuple of arrays at every step
+    costs more than the term."""
     sa = s * n_actions + a
     if not has[sa]:
         return
@@ -199,10 +201,9 @@ def _outcome(acc, s, a, s2, r, t, o, seen, seen_sa, novel) -> None:
         seen_sa[sa] = n + 1.0
 
 
-@njit(cache=True, inline="always")
-def _policy(acc, s, a, enabled, last, pol, req) -> None:
+@njit(cache=True)
+def _policy(acc, s, a, enabled, last, mode, table, q, q0, temperature, mixture, req) -> None:
     """The policy source's term of one greedy pair added to ``acc``."""
-    mode, table, q, q0, temperature, mixture = pol
     n_comb = acc.shape[0]
     if mode == 0:  # repeats every, variant paper
         for c in range(n_comb):
@@ -257,45 +258,34 @@ def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt) -> int
 
 
 @njit(cache=True)
-def _flush(sv, acc, seen, logp, marg, enabled, se) -> int:
-    """Score the batch (each source whose view was not empty) and update."""
+def _flush(acc, seen, logp, marg, enabled, weights, h, stationary, bits, threshold, req
+           ) -> int:
+    """Score the batch (each source whose view was not empty) and update; the estimate."""
     n_comb = acc.shape[1]
     total = np.zeros(n_comb)
-    weights = se[8]
     for i in range(acc.shape[0]):
         if seen[i]:
             for c in range(n_comb):
                 total[c] = total[c] + weights[i] * acc[i, c]
         acc[i, :] = 0.0
         seen[i] = False
-    return _update(logp, total, se[3], se[4], se[5], se[2], se[6], marg, enabled)
+    return _update(logp, total, h, stationary, bits, threshold, req, marg, enabled)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _record(rec_n, rec_m, n_rec, n_ev, marg):
     """``_Estimation``: of consecutive records with the same pair count, the latest."""
     if rec_n[n_rec - 1] == n_ev:
         n_rec -= 1
     rec_n[n_rec] = n_ev
-    rec_m[n_rec] = marg
+    for j in range(len(marg)):
+        rec_m[n_rec, j] = marg[j]
     return n_rec + 1
 
 
-@njit(cache=True, inline="always")
-def _observe(sv, s, a, explored, enabled_then, s2, r, term, o, pol, se):
-    """One step into the run's session; True when its posterior was updated."""
-    (acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last, _) = sv
-    l, observe_all, reads_all, kinds = se[0], se[1], se[9], se[10]
-    if explored and not observe_all:
-        return False
-    for i in range(len(kinds)):
-        if explored and not reads_all[i]:
-            continue
-        seen[i] = True
-        if kinds[i] == 0:
-            _outcome(acc[i], s, a, s2, r, term, o, seen_o, seen_sa, novel)
-        else:
-            _policy(acc[i], s, a, enabled_then, last, pol, se[6])
+@njit(cache=True)
+def _full(cnt, explored, observe_all, l) -> bool:
+    """Count one observed step; whether its batch is complete (``Session.observe``)."""
     if not explored:
         cnt[0] += 1  # n_evidence
         cnt[1] += 1  # pending greedy pairs
@@ -304,40 +294,56 @@ def _observe(sv, s, a, explored, enabled_then, s2, r, term, o, pol, se):
         return False
     cnt[1] = 0
     cnt[2] = 0
-    cnt[3] = _flush(sv, acc, seen, logp, marg, enabled, se)  # the estimate
-    cnt[4] += 1  # updates
     return True
 
 
 @njit(cache=True)
 def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se, bank_q,
              info, rec, reset, step) -> float:
-    """One episode of one run (``rollout``'s loop body); its return."""
+    """One episode of one run (``rollout``'s loop body with ``_Estimation.observe``); its
+    return. Tuples are unpacked here, once per episode, never per step."""
     ints, floats = task
     rec_n, rec_m, n_rec = rec
-    enabled, marg, cnt = sv[4], sv[3], sv[5]
+    acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last, then = sv
+    (o_kind, n_codes, codes, counts, pools, totals, has, novel_pool, rewards, o_alpha,
+     lapse, keep, adapt, n_actions) = o
+    mode, table, pq, q0, temperature, mixture = pol
+    l, observe_all, threshold, h, stationary, bits, req = se[:7]
+    every, weights, reads_all, kinds = se[7], se[8], se[9], se[10]
     alpha, gamma = ag[7], ag[8]
+    n_a = len(enabled)
     s = reset(st, ints, floats, env_mt)
     g = 0.0
     while True:
         explored = uniform(ag_mt) < eps
         if explored:
-            a = _explore(s, kind, enabled, bank_q, cnt[3], marg, se[6], info, ctr, ag,
-                         ag_mt)
+            a = _explore(s, kind, enabled, bank_q, cnt[3], marg, req, info, ctr, ag, ag_mt)
         else:
             a = _greedy(q[s], enabled)
-        then = sv[10]
         if kind > 0:
-            then[:] = enabled  # the mask at choice time
+            for b in range(n_a):  # the mask at choice time (a loop: no slice machinery)
+                then[b] = enabled[b]
         s2, r, term, trunc = step(st, ints, floats, a, env_mt)
         g += r
-        if kind > 0 and _observe(sv, s, a, explored, then, s2, r, term, o, pol, se):
-            if cnt[4] % se[7] == 0:
-                n_rec[run] = _record(rec_n[run], rec_m[run], n_rec[run], cnt[0], marg)
-        if term:
-            target = r
-        else:
-            target = r + gamma * q[s2][_greedy(q[s2], enabled)]
+        if kind > 0 and (observe_all or not explored):
+            for i in range(len(kinds)):
+                if explored and not reads_all[i]:
+                    continue
+                seen[i] = True
+                if kinds[i] == 0:
+                    _outcome(acc[i], s, a, s2, r, term, o_kind, n_codes, codes, counts, pools,
+                             totals, has, novel_pool, rewards, o_alpha, lapse, keep, adapt,
+                             n_actions, seen_o, seen_sa, novel)
+                else:
+                    _policy(acc[i], s, a, then, last, mode, table, pq, q0, temperature,
+                            mixture, req)
+            if _full(cnt, explored, observe_all, l):
+                cnt[3] = _flush(acc, seen, logp, marg, enabled, weights, h, stationary, bits,
+                                threshold, req)
+                cnt[4] += 1
+                if cnt[4] % every == 0:
+                    n_rec[run] = _record(rec_n[run], rec_m[run], n_rec[run], cnt[0], marg)
+        target = r if term else r + gamma * q[s2][_greedy(q[s2], enabled)]
         q[s, a] += alpha * (target - q[s, a])
         if term or trunc:
             return g
