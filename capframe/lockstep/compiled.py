@@ -73,7 +73,9 @@ def _in_threads(kernel, per_run, shared, outs, path, threads: int) -> None:
         mine = [a[lo:hi] for a in outs]
         args = (*run[:4], *shared, *mine)
         fn = kernel.runner(args)
-        jobs.append(threading.Thread(target=fn, args=(*args, path.reset, path.step)))
+        # daemon: a SIGTERM in the main thread ends the process without waiting for them
+        jobs.append(threading.Thread(target=fn, args=(*args, path.reset, path.step),
+                                     daemon=True))
     for t in jobs:
         t.start()
     for t in jobs:
@@ -172,7 +174,7 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
     def work(i, fn, args, path):
         found[i] = fn(*args, path.reset, path.step)
 
-    workers = [threading.Thread(target=work, args=(i, fn, args, path))
+    workers = [threading.Thread(target=work, args=(i, fn, args, path), daemon=True)
                for i, (_, _, args, fn, path) in enumerate(todo)]
     for i in range(0, len(workers), max(1, threads)):
         batch = workers[i:i + max(1, threads)]

@@ -7,6 +7,7 @@ Each test here failed on the release before this one (the defect it names)."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import os
 import shutil
 import signal
@@ -182,6 +183,32 @@ def test_a_folder_with_the_users_files_is_refused_without_force(whole, tmp_path,
 # -- clean shutdown --------------------------------------------------------------------------
 
 
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_sigterm_stops_a_compiled_lock_step_run_cleanly(tmp_path):
+    """The compiled engine runs on threads inside the run's process: a SIGTERM still ends
+    it at once with one line, and what it leaves is resumable (no part half written)."""
+    config = write_config(tmp_path, extra="")
+    config.write_text(config.read_text().replace("trials = 2", "trials = 40").replace(
+        "episodes = 25", "episodes = 400").replace("workers = 1", "workers = 2\nengine = "
+                                                    "\"lockstep\""))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "capframe.cli", "run", str(config),
+                             "--out", str(out), "--no-plots"], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for _ in range(2400):  # until the online phase has begun (the bank is saved first)
+        if (out / "bank.npz").exists():
+            break
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
+    assert not list((out / "parts").glob(".*.tmp")) if (out / "parts").is_dir() else True
+
+
+
 def _children(pid: int) -> list[int]:
     out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
     return [int(p) for p in out.stdout.split()]
@@ -202,7 +229,7 @@ def _alive(pid: int) -> bool:
 def test_no_worker_outlives_its_parent(tmp_path, sig):
     config = write_config(tmp_path, extra="")
     text = config.read_text().replace("trials = 2", "trials = 10").replace(
-        "workers = 1", "workers = 2")
+        "workers = 1", "workers = 2\nengine = \"loop\"")  # the loop engine's pool
     config.write_text(text)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "capframe.cli", "run", str(config),
