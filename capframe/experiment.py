@@ -30,8 +30,8 @@ from capframe.lockstep.compiled import available as compiled_available
 from capframe.lockstep.compiled import pretrain_compiled
 from capframe.lockstep.run import choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
-                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, read_part,
-                             write_part)
+                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, merged_csv,
+                             read_part, write_part)
 from capframe.session import Session
 from capframe.sizing import check_size, run_size
 from capframe.workers import map_jobs, stop_on_signals, uninterrupted
@@ -429,7 +429,7 @@ def _results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, pl
     plots)``."""
     from capframe.results import summarise
 
-    names, space = bank.space.names, bank.space
+    space = bank.space
     returns: dict = {}
     estimates: dict = {}
     contribution_rows = []
@@ -443,14 +443,11 @@ def _results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, pl
                     estimates.setdefault(agent, {})[(trial, cname)] = est
             contribution_rows.extend(crows or ())
     agents = [a for a in AGENTS if a in returns]
-    files = {
-        "returns.csv": csv_bytes(RETURNS_HEADER, [
-            (a, t, c, ep, g) for a in agents for (t, c), ret in returns[a].items()
-            for ep, g in enumerate(ret)]),
-        "estimates.csv": csv_bytes(ESTIMATES_HEADER, [
-            (a, t, c, step, n, m) for a in agents for (t, c), est in
-            estimates.get(a, {}).items() for step, marg in est for n, m in zip(names, marg)]),
-    }
+    parts = [rd.part(t, c) for t in range(cfg.experiment.trials)
+             for c in combinations(cfg, space)]  # every one verified or just written
+    files = {f"{kind}.csv": merged_csv(header, [p.with_suffix(f".{kind}.csv") for p in parts],
+                                       agents)
+             for kind, header in (("returns", RETURNS_HEADER), ("estimates", ESTIMATES_HEADER))}
     if cfg.experiment.record_contributions:
         order = {a: i for i, a in enumerate(AGENTS)}
         contribution_rows.sort(key=lambda r: order[r[0]])  # stable: agent, trial, combination

@@ -222,6 +222,22 @@ class RunDir:
                     tmp.unlink()
 
 
+def merged_csv(header, parts, agents) -> bytes:
+    """The final CSV from the parts' own bytes (each part's rows grouped by agent, as
+    :func:`write_part` writes them): header, then per agent in ``agents`` order each part's
+    block of that agent, parts in the order given. The same bytes as formatting every row
+    again, without formatting them twice."""
+    blocks: dict[str, list[bytes]] = {a: [] for a in agents}
+    for path in parts:
+        text = path.read_bytes()
+        starts = sorted((i + 1, a) for a in agents
+                        if (i := text.find(b"\n" + a.encode() + b",")) >= 0)
+        for (start, agent), end in zip(starts, [s for s, _ in starts[1:]] + [len(text)]):
+            blocks[agent].append(text[start:end])
+    head = csv_bytes(header, [])
+    return head + b"".join(b for a in agents for b in blocks[a])
+
+
 def write_part(base: Path, ident: dict, tables: dict[str, list[tuple]]) -> None:
     """Write one finished trial's CSVs, then its manifest (which marks it complete):
     ``ident`` (config digest, seed, trial, combination) and per file its rows and SHA-256."""

@@ -250,3 +250,25 @@ def test_auto_takes_lock_step_only_where_it_pays(small):
     assert choose_engine(cfg, task, 360, said.append) == ("compiled" if compiled
                                                           else "lockstep")
     assert said[-1].endswith("lock-step (360 runs together)")
+
+
+def test_final_csvs_are_merged_from_the_parts_bytes_unchanged(tmp_path):
+    """merged_csv gives exactly what formatting every row again gives (agents in order,
+    each part's block of each agent, an agent missing from some parts)."""
+    from capframe.rundir import RETURNS_HEADER, csv_bytes, merged_csv, write_part
+
+    rng = random.Random(1)
+    rows, parts = {}, []
+    for trial in range(3):
+        for combo in ("none", "fast,open"):  # a name csv must quote
+            base = tmp_path / f"t{trial}_{combo}"
+            table = [(a, trial, combo, ep, rng.choice([-1.0, 0.1, 1e-300, 49.0]))
+                     for a in ("rl", "rlc", "rlc-kexp") if not (a == "rl" and trial == 1)
+                     for ep in range(4)]
+            write_part(base, {"trial": trial}, {"returns": table})
+            parts.append(base.with_suffix(".returns.csv"))
+            for r in table:
+                rows.setdefault(r[0], []).append(r)
+    agents = ["rl", "rlc", "rlc-kexp"]
+    want = csv_bytes(RETURNS_HEADER, [r for a in agents for r in rows[a]])
+    assert merged_csv(RETURNS_HEADER, parts, agents) == want
