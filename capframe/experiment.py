@@ -28,7 +28,7 @@ from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
 from capframe.lockstep.compiled import available as compiled_available
 from capframe.lockstep.compiled import pretrain_compiled
-from capframe.lockstep.run import choose_engine, chunks, lockstep_job
+from capframe.lockstep.run import AUTO_PRETRAIN_EPISODES, choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
                              RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, merged_csv,
                              read_part, write_part)
@@ -122,7 +122,7 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
     if cfg.experiment.engine != "loop" and cfg.learner.name == "tabular-q" and \
-            compiled_available(probe):  # the same tables and counts, compiled
+            sum(j[2] for j in jobs) >= AUTO_PRETRAIN_EPISODES and compiled_available(probe):
         done = pretrain_compiled(cfg, jobs, make_task, make_learner,
                                  workers or os.cpu_count() or 1)
     else:

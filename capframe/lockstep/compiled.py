@@ -7,6 +7,8 @@ its own thread slot, with no per-step Python.
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 
 from capframe import seeding
@@ -15,9 +17,7 @@ from capframe.agent import AGENTS
 
 def available(task) -> bool:
     """numba importable and a compiled path for ``task``."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("numba") is None:
         return False
     return getattr(task, "compiled_steps", lambda: None)() is not None
 

@@ -13,6 +13,11 @@ agents) on: below it the loop engine is faster (benchmarks/bench_lockstep.py: a 
 lock-step iteration costs about the same for 10 runs as for 400, and the compiled engine
 pays seconds to load). A fixed number, so that the engine never depends on the workers."""
 
+AUTO_PRETRAIN_EPISODES = 10_000
+"""Pre-training episodes (all policies together) from which a tabular-q pre-training runs
+compiled (the same bank as the loop; unless ``engine = "loop"``): below it, loading numba
+costs more than it saves."""
+
 CHUNK_RUNS = 1200
 """Runs stepped together at most; a larger experiment is split into chunks of this size
 (each chunk's arrays: about 0.2 MB a run on navigation)."""
@@ -26,15 +31,16 @@ def engine_problems(cfg, task) -> list[str]:
     problems = []
     if cfg.learner.name != "tabular-q":
         problems.append(f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q")
+    from capframe.lockstep.compiled import available
+
     try:
         path = task.vector_steps([task.combination])
+        if path is None and not available(task):
+            problems.append(f"task {cfg.task.name!r} has no lock-step path (vector_steps, "
+                            "or compiled_steps with numba installed; docs/plugins.md)")
     except Exception as exc:  # a plugin's path that fails is the loop engine's business
-        problems.append(f"task {cfg.task.name!r}: vector_steps raised "
+        problems.append(f"task {cfg.task.name!r}: its lock-step path raised "
                         f"{type(exc).__name__}: {exc}")
-    else:
-        if path is None:
-            problems.append(f"task {cfg.task.name!r} has no lock-step path "
-                            "(Task.vector_steps, docs/plugins.md)")
     if getattr(task, "has_action_validity", False):
         problems.append(f"task {cfg.task.name!r} declares action validity, which the "
                         "lock-step engine does not model yet")
