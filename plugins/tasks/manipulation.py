@@ -429,6 +429,15 @@ class ManipulationTask(Task):
                 return self._pick(group)
         raise AssertionError("unreachable: pairs is not empty")
 
+    def compiled_steps(self):
+        """The compiled lock-step path (:mod:`capframe_plugins.tasks.manipulation_kernel`),
+        or None without numba."""
+        try:
+            from capframe_plugins.tasks import manipulation_kernel as kernel
+        except ImportError:
+            return None
+        return kernel.compiled(self)
+
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:
         return np.array(self.board, dtype=np.int64)

@@ -8,6 +8,8 @@ matters; statistical checks use seeded tasks and a tolerance of 4 binomial stand
 
 from __future__ import annotations
 
+import importlib.util
+
 import itertools
 import json
 import math
@@ -664,7 +666,9 @@ def test_check_task_on_registered_manipulation():
     spec = capframe.get_registry().get("task", "manipulation")
     assert spec.gym_id == "capframe/Manipulation-v0"
     report = check_task(spec, n_steps=1000)
-    assert len(report) == 8
+    compiled = importlib.util.find_spec("numba") is not None  # its compiled path is checked
+    assert len(report) == 8 + compiled
+    assert compiled == any("lock-step" in line for line in report)
 
 
 # ------------------------------------------------------------------------------------------

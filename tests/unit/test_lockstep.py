@@ -214,6 +214,17 @@ def test_chunks_do_not_change_a_run(small, engine):
             assert alone[job] == whole[job]
 
 
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_compiled_manipulation_runs_are_the_loop_engines_runs():
+    """Outcome evidence from pre-training counts (rewards in the outcome), the planner's
+    and the person's random ties, CPython's shuffle at every reset."""
+    data = _toml(SMALL.replace('"navigation"', '"manipulation"'))
+    data["agent"] = {"epsilon": 0.6}
+    cfg = load_config_data(data)
+    bank = ex.pretrain(cfg, workers=1)
+    assert _compare(cfg, bank, [(t, c) for t in range(2) for c in range(4)], "compiled") < 1e-9
+
+
 def test_chunks_cover_every_job_once_and_fill_the_workers():
     jobs = list(range(120))
     for workers in (1, 2, 16):
