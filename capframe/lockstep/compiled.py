@@ -67,19 +67,28 @@ def _in_threads(kernel, per_run, shared, outs, path, threads: int) -> None:
 
     n = len(per_run[0])
     bounds = np.linspace(0, n, min(threads, n) + 1).astype(int)
-    jobs = []
+    jobs, failed = [], []
+
+    def guarded(fn, *args):
+        try:
+            fn(*args)
+        except Exception as exc:  # re-raised in the caller's thread below
+            failed.append(exc)
+
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         run = [a[lo:hi] for a in per_run]
         mine = [a[lo:hi] for a in outs]
         args = (*run[:4], *shared, *mine)
         fn = kernel.runner(args)
         # daemon: a SIGTERM in the main thread ends the process without waiting for them
-        jobs.append(threading.Thread(target=fn, args=(*args, path.reset, path.step),
+        jobs.append(threading.Thread(target=guarded, args=(fn, *args, path.reset, path.step),
                                      daemon=True))
     for t in jobs:
         t.start()
     for t in jobs:
         t.join()
+    if failed:
+        raise failed[0]
 
 
 def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -> dict:

@@ -277,6 +277,9 @@ def _record(rec_n, rec_m, n_rec, n_ev, marg):
     """``_Estimation``: of consecutive records with the same pair count, the latest."""
     if rec_n[n_rec - 1] == n_ev:
         n_rec -= 1
+    if n_rec >= rec_n.shape[0] - 1:  # the last slot holds the final estimate
+        raise IndexError("more estimate records than the task's max_steps allows: its "
+                         "compiled path reports too small a max_steps")
     rec_n[n_rec] = n_ev
     for j in range(len(marg)):
         rec_m[n_rec, j] = marg[j]

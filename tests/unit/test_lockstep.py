@@ -225,6 +225,24 @@ def test_compiled_manipulation_runs_are_the_loop_engines_runs():
     assert _compare(cfg, bank, [(t, c) for t in range(2) for c in range(4)], "compiled") < 1e-9
 
 
+@pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba is not installed")
+def test_a_compiled_path_that_understates_max_steps_is_an_error_not_an_overrun(small,
+                                                                                monkeypatch):
+    from types import SimpleNamespace
+
+    from capframe.lockstep.compiled import run_compiled
+
+    cfg, bank = small
+    real = NavigationTask.compiled_steps
+
+    def understated(self):
+        return SimpleNamespace(**{**vars(real(self)), "max_steps": 1})
+
+    monkeypatch.setattr(NavigationTask, "compiled_steps", understated)
+    with pytest.raises(IndexError, match="max_steps"):
+        run_compiled(cfg, bank, [(0, 1)], ex.make_person, ex.make_session)
+
+
 def test_chunks_cover_every_job_once_and_fill_the_workers():
     jobs = list(range(120))
     for workers in (1, 2, 16):
