@@ -98,8 +98,9 @@ def _has_numba() -> bool:
 
 
 def _pretrain_times(cfg):
-    """Pre-training with the loop and compiled (after a warm-up), and whether the banks'
-    arrays are equal; None without numba."""
+    """Pre-training with the loop and compiled (after loading the compiled kernel), and
+    whether the banks' arrays are equal; None without numba. Both include the banks'
+    greedy evaluation (100 episodes per policy and person, Python)."""
     import time
 
     import attrs
@@ -113,7 +114,10 @@ def _pretrain_times(cfg):
     t0 = time.perf_counter()
     a = pretrain(loop_cfg, workers=1)
     t_loop = time.perf_counter() - t0
-    pretrain(attrs.evolve(cfg, pretrain=attrs.evolve(cfg.pretrain, episodes=2)), workers=1)
+    from capframe.experiment import make_learner, make_task
+    from capframe.lockstep.compiled import pretrain_compiled
+
+    pretrain_compiled(cfg, [(cfg, 0, 2)], make_task, make_learner)  # load (or compile) it
     t0 = time.perf_counter()
     b = pretrain(cfg, workers=1)
     t_comp = time.perf_counter() - t0
