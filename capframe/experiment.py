@@ -30,8 +30,8 @@ from capframe.lockstep.compiled import available as compiled_available
 from capframe.lockstep.compiled import pretrain_compiled
 from capframe.lockstep.run import AUTO_PRETRAIN_EPISODES, choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
-                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, merged_csv,
-                             read_part, write_part)
+                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, job_tables,
+                             merged_csv, read_part, write_part)
 from capframe.session import Session
 from capframe.sizing import check_size, run_size
 from capframe.workers import map_jobs, stop_on_signals, uninterrupted
@@ -223,15 +223,6 @@ def _contribution_rows(session: Session, space, every: int) -> list[tuple]:
             if (i // per_update + 1) % every == 0 for j, name in enumerate(space.names)]
 
 
-def _job_rows(results, trial: int, cname: str, names) -> tuple[list[tuple], list[tuple]]:
-    ret, est = [], []
-    for agent, (returns, estimates) in results.items():
-        ret.extend((agent, trial, cname, ep, g) for ep, g in enumerate(returns))
-        for step, marg in estimates:
-            est.extend((agent, trial, cname, step, n, m) for n, m in zip(names, marg))
-    return ret, est
-
-
 def _results_of(tables: dict, names) -> tuple[dict, list | None]:
     """A verified part's rows back into :func:`run_job`'s shape (for ``--resume``)."""
     results: dict = {}
@@ -252,8 +243,7 @@ def _trial_job(args):
     contributions = {} if cfg.experiment.record_contributions else None
     results = run_job(cfg, bank, trial, combo, contributions)
     cname = bank.space.combination_name(combo)
-    ret, est = _job_rows(results, trial, cname, bank.space.names)
-    tables = {"returns": ret, "estimates": est}
+    tables = job_tables(results, trial, cname, bank.space.names)
     contribution_rows = None
     if contributions is not None:
         contribution_rows = [(agent, trial, cname, *r) for agent, rs in contributions.items()

@@ -28,6 +28,7 @@ import re
 import shutil
 import stat
 from pathlib import Path
+from typing import NamedTuple
 
 from capframe.checkpoint import atomic_write_bytes
 from capframe.errors import ConfigError
@@ -238,14 +239,51 @@ def merged_csv(header, parts, agents) -> bytes:
     return head + b"".join(b for a in agents for b in blocks[a])
 
 
-def write_part(base: Path, ident: dict, tables: dict[str, list[tuple]]) -> None:
+class CsvRows(NamedTuple):
+    """Rows already formatted: a whole CSV file (header included) and its row count."""
+
+    data: bytes
+    rows: int
+
+
+def _fields(*fields) -> str:
+    """``fields`` as the csv writer writes them (quoted where needed), comma-joined."""
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="").writerow(fields)
+    return buf.getvalue()
+
+
+def job_tables(results, trial: int, cname: str, names) -> dict[str, CsvRows]:
+    """One trial's ``returns`` and ``estimates`` (``results``: agent -> (returns,
+    estimates)) formatted as :func:`csv_bytes` formats their rows, byte for byte: the
+    fields that repeat (agent, trial, combination, capability) once, the numbers by
+    ``repr`` per row (several times faster than a csv writer over row tuples)."""
+    ret, est, n_ret, n_est = [], [], 0, 0
+    quoted = [_fields(n) for n in names]
+    for agent, (returns, estimates) in results.items():
+        pre = _fields(agent, trial, cname)
+        ret.append("".join([f"{pre},{ep},{g!r}\n" for ep, g in enumerate(returns)]))
+        n_ret += len(returns)
+        est.append("".join([f"{pre},{step},{q},{m!r}\n" for step, marg in estimates
+                            for q, m in zip(quoted, marg)]))
+        n_est += len(estimates) * len(names)
+    return {"returns": CsvRows(csv_bytes(RETURNS_HEADER, []) + "".join(ret).encode(), n_ret),
+            "estimates": CsvRows(csv_bytes(ESTIMATES_HEADER, []) + "".join(est).encode(),
+                                 n_est)}
+
+
+def write_part(base: Path, ident: dict, tables: dict) -> None:
     """Write one finished trial's CSVs, then its manifest (which marks it complete):
-    ``ident`` (config digest, seed, trial, combination) and per file its rows and SHA-256."""
+    ``ident`` (config digest, seed, trial, combination) and per file its rows and SHA-256.
+    A table is a list of row tuples or :class:`CsvRows` already formatted."""
     files = {}
     for kind, rows in tables.items():
-        data = csv_bytes(HEADERS[kind], rows)
+        if isinstance(rows, CsvRows):
+            data, n = rows
+        else:
+            data, n = csv_bytes(HEADERS[kind], rows), len(rows)
         atomic_write_bytes(base.with_suffix(f".{kind}.csv"), data)
-        files[kind] = {"rows": len(rows), "sha256": hashlib.sha256(data).hexdigest()}
+        files[kind] = {"rows": n, "sha256": hashlib.sha256(data).hexdigest()}
     manifest = {"format": PART_FORMAT, **ident, "files": files}
     atomic_write_bytes(base.with_suffix(".part.json"),
                        json.dumps(manifest, sort_keys=True).encode())

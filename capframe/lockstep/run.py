@@ -4,7 +4,7 @@ job that runs a chunk of trials and writes their parts."""
 from __future__ import annotations
 
 from capframe.errors import ConfigError
-from capframe.rundir import write_part
+from capframe.rundir import job_tables, write_part
 from capframe.workers import uninterrupted
 
 AUTO_RUNS = 96
@@ -127,10 +127,9 @@ def lockstep_job(chunk, worker: dict, kind: str = "lockstep", threads: int = 1):
     out = []
     for trial, combo, part in chunk:
         res = results[(trial, combo)]
-        cname = bank.space.combination_name(combo)
-        ret, est = ex._job_rows(res, trial, cname, bank.space.names)
+        tables = job_tables(res, trial, bank.space.combination_name(combo), bank.space.names)
         with uninterrupted():
             write_part(part, {**worker["ident"], "trial": trial, "combination": combo},
-                       {"returns": ret, "estimates": est})
+                       tables)
         out.append((trial, combo, res, None))
     return out
