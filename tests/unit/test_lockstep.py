@@ -301,3 +301,22 @@ def test_final_csvs_are_merged_from_the_parts_bytes_unchanged(tmp_path):
     agents = ["rl", "rlc", "rlc-kexp"]
     want = csv_bytes(RETURNS_HEADER, [r for a in agents for r in rows[a]])
     assert merged_csv(RETURNS_HEADER, parts, agents) == want
+
+
+def test_parts_are_formatted_as_the_csv_writer_would():
+    """job_tables writes each trial's rows directly; the bytes must be csv_bytes' bytes of
+    the same rows, quoted names and special floats included."""
+    from capframe.rundir import ESTIMATES_HEADER, RETURNS_HEADER, csv_bytes, job_tables
+
+    rng = random.Random(2)
+    odd = [0.1, 1 / 3, 1e-300, -0.0, float("nan"), float("inf"), 5e-324, 1e16, -37.0]
+    for cname, names in (("fast+open", ("fast", "open")), ("a,b+c", ("a,b", 'c"d'))):
+        results = {"rl": ([rng.choice(odd) for _ in range(40)], []),
+                   "rlc": ([rng.random() for _ in range(40)],
+                           [(i, tuple(rng.choice(odd) for _ in names)) for i in range(25)])}
+        ret = [(a, 3, cname, ep, g) for a, (gs, _) in results.items() for ep, g in enumerate(gs)]
+        est = [(a, 3, cname, step, n, m) for a, (_, es) in results.items() for step, marg in es
+               for n, m in zip(names, marg)]
+        tables = job_tables(results, 3, cname, names)
+        assert tables["returns"] == (csv_bytes(RETURNS_HEADER, ret), len(ret))
+        assert tables["estimates"] == (csv_bytes(ESTIMATES_HEADER, est), len(est))
