@@ -1,5 +1,6 @@
 """The compiled lock-step engine's kernel (numba): every run's whole online phase, one run
-per loop iteration, the runs spread over threads (``prange``).
+after another in :func:`run_all`, which releases the GIL so that
+:mod:`capframe.lockstep.compiled` spreads slices of the runs over threads.
 
 Each run is :func:`capframe.agent.run_online` statement for statement: the same draws from
 the same streams (:mod:`capframe.lockstep.mt`), epsilon-greedy with probing and advice, the
