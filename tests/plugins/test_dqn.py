@@ -589,3 +589,25 @@ def test_a_mistyped_dqn_state_is_refused_by_name(edit):
     with pytest.raises(CheckpointError, match=r"dqn state"):
         make().load_state_dict(state)
     make().load_state_dict(lr.state_dict())  # the untouched state loads
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.2, 0.5, 1.0])
+def test_unknown_fraction_is_the_share_of_pre_training_episodes_without_the_person(fraction):
+    """``dqn-conditioned``: an episode trains the unknown slot (the random-capability
+    policy) with probability ``unknown_fraction``, else the slot of the episode's person."""
+    from capframe_plugins.learners.dqn.bank import _ConditionedTask
+
+    task = NavigationTask()  # a fresh random person every episode
+    adapter = _ConditionedTask(task, fraction, random.Random(7))
+    n, episodes, unknown = task.n_discrete_states, 2000, 0
+    for ep in range(episodes):
+        s = adapter.reset_index(seed=ep if ep == 0 else None)
+        slot = s // n
+        if slot == adapter.unknown:
+            unknown += 1
+        else:
+            assert slot == task.combination  # the person's own slot
+        s2, *_ = adapter.step_index(0)
+        assert s2 // n == slot  # every step of the episode in the same slot
+    sd = (fraction * (1 - fraction) / episodes) ** 0.5
+    assert abs(unknown / episodes - fraction) <= 4 * sd + 1e-12
