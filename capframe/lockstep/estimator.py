@@ -30,7 +30,7 @@ class BatchedSessions:
         self.bits = np.asarray(ts.space.bits, dtype=np.float64)  # (C, k)
         self.n_comb, self.k = self.bits.shape
         self.observe_all = ts.wants_exploratory
-        self.parts = []  # (kind, arrays, weight, reads exploratory)
+        self.parts = []  # (batched form, weight or None, reads exploratory steps)
         self.info = None
         for src, w, reads in zip(ts.sources, ts.weights, ts._reads):
             weight = w if ts._weighted and w != 1.0 else None
