@@ -15,6 +15,18 @@ from capframe import seeding
 from capframe.agent import AGENTS
 
 
+def optional_kernel(module: str, task):
+    """What a task's ``compiled_steps()`` returns: ``module.compiled(task)``, or None where
+    the module (which imports numba) cannot be imported."""
+    import importlib
+
+    try:
+        kernel = importlib.import_module(module)
+    except ImportError:
+        return None
+    return kernel.compiled(task)
+
+
 def available(task) -> bool:
     """numba importable and a compiled path for ``task``."""
     if importlib.util.find_spec("numba") is None:
@@ -22,25 +34,10 @@ def available(task) -> bool:
     return getattr(task, "compiled_steps", lambda: None)() is not None
 
 
-def _outcome_tuple(part):
-    if part is None:
-        z = np.zeros(0)
-        return (0, 1, np.zeros(1, np.int64), np.zeros((1, 1)), z, np.zeros((1, 1)),
-                np.zeros(1, np.bool_), z, z, 1.0, 0.5, 0.5, False, 1)
-    kind = {"model": 0, "state": 1, "state-reward": 2}[part.kind]
-    return (kind, part.n_codes, part.codes, part.counts, part.pools, part.totals, part.has,
-            part.novel_pool, part.rewards, part.alpha, part.lapse, part.keep,
-            bool(part.adapt), part.n_actions)
-
-
-def _policy_tuple(part, n_comb):
-    if part is None:
-        z = np.zeros((1, 1, 1))
-        return (0, z, z, np.zeros((1, 1)), 1.0, 0.5)
-    mode = 0 if part.repeats == "every" else (2 if part.variant == "masked-combination" else 1)
-    table = part.table if mode == 0 else np.zeros((1, 1, 1))
-    return (mode, np.ascontiguousarray(table), np.ascontiguousarray(part.q),
-            np.ascontiguousarray(part.q0), float(part.p.temperature), float(part.p.mixture))
+_NO_OUTCOME = (0, 1, np.zeros(1, np.int64), np.zeros((1, 1)), np.zeros(0), np.zeros((1, 1)),
+               np.zeros(1, np.bool_), np.zeros(0), np.zeros(0), 1.0, 0.5, 0.5, False, 1)
+_NO_POLICY = (0, np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), 1.0, 0.5)
+"""The kernel's arguments for a source a config does not have (same types, never read)."""
 
 
 def _session_tuple(cfg, template, bank, q0, n_states):
@@ -48,47 +45,54 @@ def _session_tuple(cfg, template, bank, q0, n_states):
     from capframe.lockstep.estimator import BatchedSessions
 
     b = BatchedSessions(template, bank, 1, n_states, q0)
-    names = [type(arrays).__name__ for arrays, _, _ in b.parts]
-    outcome = next((a for a, _, _ in b.parts if type(a).__name__ == "OutcomeArrays"), None)
-    policy = next((a for a, _, _ in b.parts if type(a).__name__ == "PolicyArrays"), None)
+    kinds = [arrays.kernel_kind for arrays, _, _ in b.parts]  # "outcome" or "policy"
+    args = {kind: arrays.kernel_args() for kind, (arrays, _, _) in zip(kinds, b.parts)}
     weights = np.array([1.0 if w is None else w for _, w, _ in b.parts])
     se = (b.l, bool(b.observe_all), float(b.d), float(b.h), np.asarray(b.stationary, float),
           b.bits, np.asarray(b.req, np.bool_), cfg.experiment.record_every, weights,
           np.array([r for _, _, r in b.parts], np.bool_),
-          np.array([0 if n == "OutcomeArrays" else 1 for n in names], np.int64),
+          np.array([0 if k == "outcome" else 1 for k in kinds], np.int64),
           b.logp[0].copy(), b.marginals[0].copy(), b.enabled[0].copy(), int(b.estimate[0]))
     info = b.info if b.info is not None else np.ones(q0.shape)
-    return se, _outcome_tuple(outcome), _policy_tuple(policy, b.n_comb), info
+    return se, args.get("outcome", _NO_OUTCOME), args.get("policy", _NO_POLICY), info
 
 
-def _in_threads(kernel, per_run, shared, outs, path, threads: int) -> None:
-    """The runs split over ``threads`` (the kernel releases the GIL), each its own slice."""
+def _in_threads(calls, threads: int) -> list:
+    """Run ``calls`` (``(fn, args)``; compiled kernels release the GIL) at most ``threads``
+    at a time, in daemon threads (a SIGTERM in the main thread ends the process without
+    waiting for them); their results in order, or the first exception, re-raised here."""
     import threading
 
-    n = len(per_run[0])
-    bounds = np.linspace(0, n, min(threads, n) + 1).astype(int)
-    jobs, failed = [], []
+    results, failed = [None] * len(calls), []
 
-    def guarded(fn, *args):
+    def work(i, fn, args):
         try:
-            fn(*args)
-        except Exception as exc:  # re-raised in the caller's thread below
+            results[i] = fn(*args)
+        except Exception as exc:
             failed.append(exc)
 
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        run = [a[lo:hi] for a in per_run]
-        mine = [a[lo:hi] for a in outs]
-        args = (*run[:4], *shared, *mine)
-        fn = kernel.runner(args)
-        # daemon: a SIGTERM in the main thread ends the process without waiting for them
-        jobs.append(threading.Thread(target=guarded, args=(fn, *args, path.reset, path.step),
-                                     daemon=True))
-    for t in jobs:
-        t.start()
-    for t in jobs:
-        t.join()
+    step = max(1, threads)
+    for lo in range(0, len(calls), step):
+        batch = [threading.Thread(target=work, args=(i, *calls[i]), daemon=True)
+                 for i in range(lo, min(lo + step, len(calls)))]
+        for t in batch:
+            t.start()
+        for t in batch:
+            t.join()
     if failed:
         raise failed[0]
+    return results
+
+
+def _run_slices(kernel, per_run, shared, outs, path, threads: int) -> None:
+    """The runs split into ``threads`` slices, each run by the kernel in its own thread."""
+    n = len(per_run[0])
+    bounds = np.linspace(0, n, min(threads, n) + 1).astype(int)
+    calls = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        args = (*[a[lo:hi] for a in per_run], *shared, *[a[lo:hi] for a in outs])
+        calls.append((kernel.runner(args), (*args, path.reset, path.step)))
+    _in_threads(calls, len(calls))
 
 
 def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -> dict:
@@ -135,7 +139,7 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
               np.ascontiguousarray(bank.tabular), np.ascontiguousarray(info, float))
     per_run = (kinds, states, env_mts, ag_mts)
     outs = (returns, rec_n, rec_m, n_rec, finals)
-    _in_threads(kernel, per_run, shared, outs, path, threads)
+    _run_slices(kernel, per_run, shared, outs, path, threads)
     out: dict = {}
     for i, (trial, combo, agent) in enumerate(ident):
         est = []
@@ -153,8 +157,6 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
     """:func:`capframe.experiment._pretrain_job` for every ``(cfg, combo, episodes)`` job,
     compiled, the policies on ``threads`` threads: ``[(combo, state_dict, counts)]``, the
     same tables and counts as the loop."""
-    import threading
-
     from capframe.lockstep import kernel
     from capframe.lockstep.mt import state_of
     from capframe.outcomes import OutcomeCounts
@@ -178,19 +180,8 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
                 (float(episodes), p.epsilon_start, p.epsilon_end, learner.alpha,
                  learner.gamma))
         todo.append((combo, learner, args, kernel.pretrainer(args), path))
-    found: dict = {}
-
-    def work(i, fn, args, path):
-        found[i] = fn(*args, path.reset, path.step)
-
-    workers = [threading.Thread(target=work, args=(i, fn, args, path), daemon=True)
-               for i, (_, _, args, fn, path) in enumerate(todo)]
-    for i in range(0, len(workers), max(1, threads)):
-        batch = workers[i:i + max(1, threads)]
-        for w in batch:
-            w.start()
-        for w in batch:
-            w.join()
+    found = _in_threads([(fn, (*args, path.reset, path.step)) for _, _, args, fn, path in todo],
+                        threads)
     out = []
     for i, (combo, learner, args, _, _) in enumerate(todo):
         keys, rewards, n_seen = found[i]

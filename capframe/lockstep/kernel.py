@@ -32,17 +32,22 @@ terminated, truncated)``."""
 _RUNNERS: dict = {}
 
 
-def runner(args):
-    """:func:`run_all` compiled for ``args`` (all but ``reset`` and ``step``): cached on
-    disk, and per process here."""
+def _compiled(fn, result, args):
+    """``fn`` compiled for ``args`` (the task's ``reset`` and ``step`` appended as
+    first-class functions), returning ``result``: cached on disk, and per process here."""
     import numba
 
-    sig = types.void(*(numba.typeof(a) for a in args), types.FunctionType(RESET_SIGNATURE),
-                     types.FunctionType(STEP_SIGNATURE))
-    fn = _RUNNERS.get(sig)
-    if fn is None:
-        fn = _RUNNERS[sig] = njit(sig, cache=True, nogil=True)(run_all)
-    return fn
+    sig = result(*(numba.typeof(a) for a in args), types.FunctionType(RESET_SIGNATURE),
+                 types.FunctionType(STEP_SIGNATURE))
+    compiled = _RUNNERS.get(sig)
+    if compiled is None:
+        compiled = _RUNNERS[sig] = njit(sig, cache=True, nogil=True)(fn)
+    return compiled
+
+
+def runner(args):
+    """:func:`run_all` compiled for ``args`` (all but ``reset`` and ``step``)."""
+    return _compiled(run_all, types.void, args)
 
 
 @njit(cache=True)
@@ -308,14 +313,13 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
     return. Tuples are unpacked here, once per episode, never per step."""
     ints, floats = task
     rec_n, rec_m, n_rec = rec
-    acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last, then = sv
+    acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last = sv
     (o_kind, n_codes, codes, counts, pools, totals, has, novel_pool, rewards, o_alpha,
      lapse, keep, adapt, n_actions) = o
     mode, table, pq, q0, temperature, mixture = pol
     l, observe_all, threshold, h, stationary, bits, req = se[:7]
     every, weights, reads_all, kinds = se[7], se[8], se[9], se[10]
     alpha, gamma = ag[7], ag[8]
-    n_a = len(enabled)
     s = reset(st, ints, floats, env_mt)
     g = 0.0
     while True:
@@ -324,9 +328,6 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
             a = _explore(s, kind, enabled, bank_q, cnt[3], marg, req, info, ctr, ag, ag_mt)
         else:
             a = _greedy(q[s], enabled)
-        if kind > 0:
-            for b in range(n_a):  # the mask at choice time (a loop: no slice machinery)
-                then[b] = enabled[b]
         s2, r, term, trunc = step(st, ints, floats, a, env_mt)
         g += r
         if kind > 0 and (observe_all or not explored):
@@ -339,7 +340,8 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
                              totals, has, novel_pool, rewards, o_alpha, lapse, keep, adapt,
                              n_actions, seen_o, seen_sa, novel)
                 else:
-                    _policy(acc[i], s, a, then, last, mode, table, pq, q0, temperature,
+                    # the mask is still the one of choice time: it changes only in _flush
+                    _policy(acc[i], s, a, enabled, last, mode, table, pq, q0, temperature,
                             mixture, req)
             if _full(cnt, explored, observe_all, l):
                 cnt[3] = _flush(acc, seen, logp, marg, enabled, weights, h, stationary, bits,
@@ -374,7 +376,7 @@ def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, in
               se[12].copy(), se[13].copy() if kind > 0 else np.ones(q0.shape[1], np.bool_),
               np.array([0, 0, 0, se[14], 0], dtype=np.int64), np.zeros(o[2].shape[0]),
               np.zeros(q0.shape[0] * q0.shape[1]), novel,
-              np.full(q0.shape[0], -1, dtype=np.int64), np.ones(q0.shape[1], np.bool_))
+              np.full(q0.shape[0], -1, dtype=np.int64))
         ctr = np.zeros(2)
         for ep in range(episodes):
             eps = ag[0] if ag[1] < 0.0 else ag[0] + min(1.0, ep / ag[2]) * (ag[1] - ag[0])
@@ -438,12 +440,5 @@ _COUNTS = types.Tuple((types.int64[:, ::1], types.float64[::1], types.int64[::1]
 
 
 def pretrainer(args):
-    """:func:`pretrain_one` compiled for ``args`` (cached as :func:`runner` is)."""
-    import numba
-
-    sig = _COUNTS(*(numba.typeof(a) for a in args), types.FunctionType(RESET_SIGNATURE),
-                  types.FunctionType(STEP_SIGNATURE))
-    fn = _RUNNERS.get(sig)
-    if fn is None:
-        fn = _RUNNERS[sig] = njit(sig, cache=True, nogil=True)(pretrain_one)
-    return fn
+    """:func:`pretrain_one` compiled for ``args`` (as :func:`runner`)."""
+    return _compiled(pretrain_one, _COUNTS, args)

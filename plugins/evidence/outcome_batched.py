@@ -102,3 +102,13 @@ class OutcomeArrays:
         src = self.source
         return np.array([[src.informativeness(s, a) for a in range(self.n_actions)]
                          for s in range(self.n_states)])
+
+    kernel_kind = "outcome"
+    """Which term of :mod:`capframe.lockstep.kernel` this form feeds."""
+
+    def kernel_args(self) -> tuple:
+        """The tables as the compiled kernel's ``_outcome`` takes them."""
+        kind = {"model": 0, "state": 1, "state-reward": 2}[self.kind]
+        return (kind, self.n_codes, self.codes, self.counts, self.pools, self.totals,
+                self.has, self.novel_pool, self.rewards, self.alpha, self.lapse, self.keep,
+                bool(self.adapt), self.n_actions)

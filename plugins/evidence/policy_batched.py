@@ -48,3 +48,15 @@ class PolicyArrays:
             ll = ll[idx, np.arange(len(use))[None, :]]
         out[use] = ll.T
         return out
+
+    kernel_kind = "policy"
+    """Which term of :mod:`capframe.lockstep.kernel` this form feeds."""
+
+    def kernel_args(self) -> tuple:
+        """The tables as the compiled kernel's ``_policy`` takes them."""
+        mode = 0 if self.repeats == "every" else \
+            (2 if self.variant == "masked-combination" else 1)
+        table = self.table if mode == 0 else np.zeros((1, 1, 1))
+        return (mode, np.ascontiguousarray(table), np.ascontiguousarray(self.q),
+                np.ascontiguousarray(self.q0), float(self.p.temperature),
+                float(self.p.mixture))

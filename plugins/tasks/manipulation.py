@@ -432,11 +432,9 @@ class ManipulationTask(Task):
     def compiled_steps(self):
         """The compiled lock-step path (:mod:`capframe_plugins.tasks.manipulation_kernel`),
         or None without numba."""
-        try:
-            from capframe_plugins.tasks import manipulation_kernel as kernel
-        except ImportError:
-            return None
-        return kernel.compiled(self)
+        from capframe.lockstep.compiled import optional_kernel
+
+        return optional_kernel("capframe_plugins.tasks.manipulation_kernel", self)
 
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:

@@ -372,11 +372,9 @@ class NavigationTask(Task):
     def compiled_steps(self):
         """The compiled lock-step path (:mod:`capframe_plugins.tasks.navigation_kernel`),
         or None without numba."""
-        try:
-            from capframe_plugins.tasks import navigation_kernel as kernel
-        except ImportError:
-            return None
-        return kernel.compiled(self)
+        from capframe.lockstep.compiled import optional_kernel
+
+        return optional_kernel("capframe_plugins.tasks.navigation_kernel", self)
 
     # -- gymnasium side -----------------------------------------------------------------
     def observation(self) -> np.ndarray:
