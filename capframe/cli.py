@@ -1,4 +1,4 @@
-"""``capframe`` command line: plugins | pretrain | run | plot | check."""
+"""``capframe`` command line: plugins | pretrain | run | sweep | plot | check."""
 
 from __future__ import annotations
 
@@ -45,6 +45,27 @@ def _interrupted(exc, what: str) -> None:
     """One line and exit 128 + signal number (SIGTERM 143, SIGINT 130)."""
     click.echo(f"error: interrupted by {exc}: {what}", err=True)
     sys.exit(exc.exit_code)
+
+
+def _guarded(progress, kept, work):
+    """``work()`` with the progress display closed before any message: a config error
+    exits 2, a stop by signal 128 + its number, a machine failure 1 (``kept()`` says what
+    is kept)."""
+    from capframe.workers import Interrupted
+
+    try:
+        return work()
+    except CapframeError as exc:
+        progress.close()
+        _fail(exc)
+    except Interrupted as exc:
+        progress.close()
+        _interrupted(exc, kept())
+    except (OSError, BrokenProcessPool) as exc:
+        progress.close()
+        _system_failure(exc, kept())
+    finally:
+        progress.close()
 
 
 @click.group()
@@ -104,6 +125,8 @@ def _load(config: str, overrides: tuple[str, ...]):
 
 SET_OPTION = click.option("--set", "overrides", multiple=True,
                           help="Override a config key: a.b=value.")
+QUIET_OPTION = click.option("--quiet", is_flag=True,
+                            help="No progress display or progress lines.")
 
 
 @main.command()
@@ -113,28 +136,27 @@ SET_OPTION = click.option("--set", "overrides", multiple=True,
 @click.option("--workers", type=click.IntRange(min=0), default=None,
               help="Worker processes (0: one per CPU).")
 @SET_OPTION
-def pretrain(config: str, out: str | None, workers: int | None, overrides) -> None:
+@QUIET_OPTION
+def pretrain(config: str, out: str | None, workers: int | None, overrides, quiet) -> None:
     """Pre-train the policy bank of CONFIG and save it (.npz + JSON manifest)."""
     import time
 
     from capframe.experiment import pretrain as do_pretrain
+    from capframe.progress import make_progress
     from capframe.rundir import check_writable
-    from capframe.workers import Interrupted, stop_on_signals
+    from capframe.workers import stop_on_signals
 
-    try:
+    progress = make_progress(quiet)
+    t0 = time.perf_counter()
+    path = Path(out or Path(config).with_suffix(".bank.npz").name)
+
+    def work():
         cfg = _load(config, overrides)
-        path = Path(out or Path(config).with_suffix(".bank.npz").name)
         check_writable(path)  # before, not after, the pre-training
-        t0 = time.perf_counter()
         with stop_on_signals():
-            bank = do_pretrain(cfg, workers)
-            bank.save(path)
-    except CapframeError as exc:
-        _fail(exc)
-    except Interrupted as exc:
-        _interrupted(exc, "pre-training stopped, no bank saved")
-    except (OSError, BrokenProcessPool) as exc:
-        _system_failure(exc, "no bank saved")
+            do_pretrain(cfg, workers, progress).save(path)
+
+    _guarded(progress, lambda: "pre-training stopped, no bank saved", work)
     click.echo(f"saved {path} and {path.name}.json ({time.perf_counter() - t0:.1f} s)")
 
 
@@ -154,22 +176,18 @@ def pretrain(config: str, out: str | None, workers: int | None, overrides) -> No
 @click.option("--allow-large", is_flag=True,
               help="Run even when the estimated memory exceeds half of this machine's.")
 @SET_OPTION
-def run(config, out, workers, resume, bank, no_plots, force, allow_large, overrides) -> None:
+@QUIET_OPTION
+def run(config, out, workers, resume, bank, no_plots, force, allow_large, overrides,
+        quiet) -> None:
     """Run the experiment of CONFIG: trials x combinations x agents."""
     from capframe.experiment import run_experiment
-    from capframe.workers import Interrupted
+    from capframe.progress import make_progress
 
-    try:
-        cfg = _load(config, overrides)
-        summary = run_experiment(cfg, out, workers=workers, resume=resume, bank_path=bank,
-                                 plots=not no_plots, force=force, allow_large=allow_large,
-                                 log=lambda m: click.echo(m, err=True))
-    except CapframeError as exc:
-        _fail(exc)
-    except Interrupted as exc:
-        _interrupted(exc, _what_is_kept(out))
-    except (OSError, BrokenProcessPool) as exc:
-        _system_failure(exc, _what_is_kept(out))
+    progress = make_progress(quiet)
+    summary = _guarded(progress, lambda: _what_is_kept(out), lambda: run_experiment(
+        _load(config, overrides), out, workers=workers, resume=resume, bank_path=bank,
+        plots=not no_plots, force=force, allow_large=allow_large, log=progress.log,
+        progress=progress))
     click.echo(format_summary(summary))
 
 
@@ -190,6 +208,41 @@ def format_summary(summary: dict) -> str:
         lines.append(f"wall time {w['total']} s (pre-training {w['pretrain']} s, "
                      f"online {w['online']} s, {w['workers']} workers)")
     return "\n".join(lines)
+
+
+@main.command()
+@click.argument("sweep_file", type=click.Path(dir_okay=False))
+@click.option("--out", "out", type=click.Path(file_okay=False), required=True,
+              help="Output folder: a run directory per point, sweep.csv, sweep.png.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local",
+              show_default=True, help="Where the points run.")
+@click.option("--address", default=None,
+              help="Ray only: auto (the running cluster) or HOST:PORT of a Ray head; "
+                   "without it a local Ray with --workers CPUs.")
+@click.option("--workers", type=click.IntRange(min=0), default=None,
+              help="Points run at once (0 or unset: one per CPU).")
+@click.option("--resume", is_flag=True, help="Finish an interrupted sweep in --out.")
+@click.option("--no-plots", is_flag=True, help="Skip sweep.png.")
+@QUIET_OPTION
+def sweep(sweep_file, out, executor, address, workers, resume, no_plots, quiet) -> None:
+    """Run every point of SWEEP_FILE (a base config, overrides, seeds) into --out."""
+    from capframe.progress import make_progress
+    from capframe.sweep import run_sweep
+
+    progress = make_progress(quiet)
+    result = _guarded(
+        progress, lambda: f"the finished points are kept in {out}; run the same command "
+                          "with --resume to finish",
+        lambda: run_sweep(sweep_file, out, executor=executor, workers=workers,
+                          address=address, resume=resume, progress=progress,
+                          plots=not no_plots))
+    click.echo(f"wrote {result.csv}" + (f" and {result.figure}" if result.figure else "")
+               + f" ({result.wall_s:.1f} s)")
+    if result.failed:
+        click.echo(f"error: {len(result.failed)} point(s) failed:", err=True)
+        for line in result.failed:
+            click.echo(f"  {line}", err=True)
+        sys.exit(1)
 
 
 @main.command()

@@ -26,6 +26,7 @@ from capframe.bank import PolicyBank
 from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
+from capframe.progress import Plain, Quiet
 from capframe.lockstep.compiled import available as compiled_available
 from capframe.lockstep.compiled import pretrain_compiled
 from capframe.lockstep.run import AUTO_PRETRAIN_EPISODES, choose_engine, chunks, lockstep_job
@@ -109,9 +110,11 @@ def _pretrain_job(args):
     return combo, learner.state_dict(), counts
 
 
-def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
+def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -> PolicyBank:
     """One policy per combination plus the random-capability one (paper §V-B), or the
-    learner's own kind of bank when it has one (the ``capframe_policy_bank`` hook)."""
+    learner's own kind of bank when it has one (the ``capframe_policy_bank`` hook).
+    ``progress`` (:mod:`capframe.progress`) counts the policies as they finish."""
+    progress = progress or Quiet()
     if cfg.learner.bank is not None:
         return cfg.learner.bank.pretrain(cfg, workers)
     probe = make_task(cfg)
@@ -121,12 +124,17 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None) -> PolicyBank:
     rand_eps = p.random_episodes or p.episodes * n
     jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
+    progress.phase("pre-training", len(jobs))
     if cfg.experiment.engine != "loop" and cfg.learner.name == "tabular-q" and \
             sum(j[2] for j in jobs) >= AUTO_PRETRAIN_EPISODES and compiled_available(probe):
         done = pretrain_compiled(cfg, jobs, make_task, make_learner,
                                  workers or os.cpu_count() or 1)
+        progress.advance(len(jobs))
     else:
-        done = _map(_pretrain_job, jobs, workers)
+        done = []
+        for d in map_jobs(_pretrain_job, jobs, workers or os.cpu_count() or 1):
+            done.append(d)
+            progress.advance()
     results = {combo: state for combo, state, _ in done}
     outcomes = OutcomeCounts(n)
     for combo, _, counts in sorted(done, key=lambda d: n if d[0] is None else d[0]):
@@ -254,10 +262,6 @@ def _trial_job(args):
     return trial, combo, results, contribution_rows
 
 
-def _map(fn, jobs, workers):
-    return list(map_jobs(fn, jobs, workers or os.cpu_count() or 1))
-
-
 def config_digest(cfg: ExperimentConfig) -> str:
     """SHA-256 of the effective config (:func:`capframe.config.effective_config`)."""
     return hashlib.sha256(json.dumps(effective_config(cfg), sort_keys=True,
@@ -272,11 +276,13 @@ def config_digest(cfg: ExperimentConfig) -> str:
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = None,
                    resume: bool = False, bank_path: str | Path | None = None,
                    plots: bool = True, force: bool = False, allow_large: bool = False,
-                   log=print) -> dict[str, Any]:
+                   log=print, progress=None) -> dict[str, Any]:
     """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots.
     The output folder is locked for the whole run; SIGTERM and SIGINT stop the workers and
-    raise :class:`capframe.workers.Interrupted`, leaving only complete parts."""
+    raise :class:`capframe.workers.Interrupted`, leaving only complete parts. ``progress``
+    (:mod:`capframe.progress`; default: plain lines through ``log``) follows the jobs."""
     t_start = time.perf_counter()
+    progress = progress or Plain(write=log)
     workers = workers if workers is not None else cfg.experiment.workers
     workers = workers or os.cpu_count() or 1  # 0: one per CPU, everywhere
     space = make_task(cfg).capability_space
@@ -298,7 +304,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
             cfg, make_person(cfg, combinations(cfg, space)[0]),
             cfg.experiment.trials * n_combos * len(cfg.experiment.agents), log)
         t0 = time.perf_counter()
-        bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log)
+        bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log, progress)
         bank_digest = sha256_file(bank_file)
         if resume:
             rd.check_same_run(digest, bank_digest)
@@ -313,7 +319,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
         log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
             f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
-        done = _run_jobs(cfg, jobs, workers, bank_file, ident, t1, log, engine)
+        done = _run_jobs(cfg, jobs, workers, bank_file, ident, progress, engine)
         done.update(kept)
         t_online = time.perf_counter() - t1
         summary, files, t_plots = _results(cfg, rd, bank, done, plots)
@@ -330,7 +336,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
 
 
 def _policy_bank(cfg: ExperimentConfig, rd: RunDir, bank_path, resume: bool, workers: int,
-                 log) -> tuple[PolicyBank, Path]:
+                 log, progress) -> tuple[PolicyBank, Path]:
     """The bank given (``--bank``, ``pretrain.bank``), the one of the run being resumed, or
     a new one pre-trained and saved into the run folder."""
     bank_file = Path(bank_path or cfg.pretrain.bank or rd.out / DEFAULT_BANK)
@@ -339,7 +345,7 @@ def _policy_bank(cfg: ExperimentConfig, rd: RunDir, bank_path, resume: bool, wor
         log(f"loaded policy bank {bank_file}")
         return bank, bank_file
     t0 = time.perf_counter()
-    bank = pretrain(cfg, workers)
+    bank = pretrain(cfg, workers, progress)
     bank.save(bank_file)
     log(f"pre-trained {bank.space.n_combinations + 1} policies in "
         f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
@@ -384,11 +390,11 @@ def _lockstep_chunk(chunk):
 
 
 def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, ident: dict,
-              t1: float, log, engine: str = "loop") -> dict:
+              progress, engine: str = "loop") -> dict:
     """Run the jobs (lock-step: in chunks stepped together; compiled: here, on ``workers``
     threads); ``(trial, combo) -> (results, contribution rows)``."""
     done = {}
-    step = max(1, len(jobs) // 10)
+    progress.phase("online", len(jobs))
     if engine == "compiled":
         _init_worker(cfg, bank_file, ident)
         parts = chunks(jobs, len(cfg.experiment.agents), 1)
@@ -402,13 +408,9 @@ def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, 
     else:
         results = map_jobs(_trial_job, jobs, workers, _init_worker, (cfg, bank_file, ident))
     with contextlib.closing(results):
-        for i, (trial, combo, res, crows) in enumerate(results):
+        for trial, combo, res, crows in results:
             done[(trial, combo)] = (res, crows)
-            if (i == 0 or (i + 1) % step == 0) and i + 1 < len(jobs):  # the first: an ETA
-                elapsed = time.perf_counter() - t1
-                left = elapsed / (i + 1) * (len(jobs) - i - 1)
-                log(f"  {i + 1}/{len(jobs)} jobs done ({elapsed:.0f} s, about {left:.0f} s "
-                    "left)")
+            progress.advance()
     return done
 
 

@@ -146,6 +146,10 @@ class Pool:
         for f in futures:
             yield f.result()
 
+    def submit(self, fn: Callable, job: Any):
+        """One job: its ``concurrent.futures.Future``."""
+        return self._ex.submit(fn, job)
+
     def __enter__(self) -> "Pool":
         return self
 

@@ -1,0 +1,208 @@
+"""Running a sweep: its folder, the jobs (a bank pre-trained, a point run), and the local
+process-pool executor. The Ray executor is :mod:`capframe.sweep.ray_executor`.
+
+Layout of ``DIR``::
+
+    sweep.json            the plan: the sweep's digest, its keys and points (--resume
+                          compares the digest)
+    banks/KEY.bank.npz    one bank per distinct pre-training config, shared by its points
+    runs/NAME/            one ordinary run directory per point and seed (resumable)
+    sweep.csv             a row per point and seed; sweep-aggregate.csv, sweep.png
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+from capframe.checkpoint import atomic_write_bytes
+from capframe.errors import CapframeError, ConfigError
+from capframe.sweep.plan import PointPlan, bank_path, banks
+from capframe.sweep.spec import Sweep, describe
+
+SWEEP_FORMAT = "capframe-sweep/1"
+MAX_ATTEMPTS = 3
+"""A job whose worker process dies is run again, up to this many attempts in all."""
+
+
+# -- the folder ------------------------------------------------------------------------------
+
+
+def open_sweep_dir(out: Path, sweep: Sweep, plans: list[PointPlan], resume: bool) -> None:
+    """Refuse a folder holding something else, or (``--resume``) another sweep; write
+    ``sweep.json``. The caller holds the folder's lock."""
+    state = out / "sweep.json"
+    digest = sweep.digest()
+    if resume:
+        if not state.is_file():
+            raise ConfigError(f"--out {out}: holds no sweep.json, so there is no sweep to "
+                              "resume there; drop --resume to start one")
+        try:
+            saved = json.loads(state.read_bytes()).get("sweep_sha256")
+        except (OSError, ValueError, AttributeError) as exc:
+            raise ConfigError(f"{state}: unreadable ({exc}); start the sweep in a new "
+                              "--out") from None
+        if saved != digest:
+            raise ConfigError(f"--out {out}: holds another sweep (the sweep file, its base "
+                              f"config or its points changed since: saved {str(saved)[:12]}, "
+                              f"now {digest[:12]}); start it in a new --out")
+        return
+    others = [p.name for p in out.iterdir() if p.name != ".capframe.lock"]
+    if "sweep.json" in others:
+        raise ConfigError(f"--out {out}: holds a sweep already; add --resume to finish it, "
+                          "or choose another --out")
+    if others:
+        raise ConfigError(f"--out {out}: is not empty ({', '.join(sorted(others)[:5])}); a "
+                          "sweep starts in an empty or new folder")
+    record = {"format": SWEEP_FORMAT, "sweep_sha256": digest, "sweep_file": sweep.source,
+              "base": str(sweep.base), "keys": list(sweep.keys),
+              "points": [{"name": p.point.name, "seed": p.point.seed,
+                          "overrides": p.point.overrides, "bank": p.bank_key,
+                          "error": p.error} for p in plans]}
+    atomic_write_bytes(state, json.dumps(record, indent=2, default=str).encode())
+
+
+def install(dest: Path, files: dict[str, bytes]) -> None:
+    """Write a run directory that came back as bytes (Ray): whole, or not at all."""
+    tmp = dest.with_name(f".{dest.name}.incoming")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for rel, data in files.items():
+        target = tmp / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+
+
+def read_files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != ".capframe.lock"}
+
+
+# -- the jobs (top-level functions: worker processes and Ray tasks receive them) ---------------
+
+
+def bank_job(cfg, workers: int = 1) -> dict[str, bytes]:
+    """Pre-train ``cfg``'s bank: its files (``bank.npz`` and ``bank.npz.json``) as bytes."""
+    from capframe.experiment import pretrain
+
+    with tempfile.TemporaryDirectory(prefix="capframe-bank-") as d:
+        pretrain(cfg, workers).save(Path(d) / "bank.npz")
+        return read_files(Path(d))
+
+
+def point_job(cfg, bank_file: str | None, out: str, resume: bool) -> tuple[str, object]:
+    """Run one point into ``out``: ``("ok", summary)`` or ``("failed", message)``."""
+    from capframe.experiment import run_experiment
+
+    try:
+        summary = run_experiment(cfg, out, workers=1, resume=resume, bank_path=bank_file,
+                                 plots=False, log=lambda m: None)
+    except CapframeError as exc:
+        return "failed", str(exc)
+    except Exception as exc:  # noqa: BLE001  (a plugin's failure fails its point alone)
+        return "failed", f"{type(exc).__name__}: {exc}"
+    return "ok", summary
+
+
+def _bank_file(out: Path, plan: PointPlan) -> str | None:
+    return str(bank_path(out, plan.bank_key)) if plan.bank_key else None
+
+
+def done_summary(run: Path) -> dict | None:
+    """The summary of a point finished before (``--resume``), or None."""
+    try:
+        return json.loads((run / "summary.json").read_bytes())
+    except (OSError, ValueError):
+        return None
+
+
+def _local_point(args):
+    cfg, bank_file, out = args
+    return point_job(cfg, bank_file, out, resume=(Path(out) / "parts" / "config.sha256"
+                                                   ).is_file())
+
+
+def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
+    """``bank.npz`` and its ``.json`` manifest as ``DIR/banks/KEY.bank.npz[.json]``."""
+    for name, data in files.items():
+        atomic_write_bytes(bank_path(out, key).with_name(name.replace("bank", key + ".bank",
+                                                                      1)), data)
+
+
+def _local_bank(args):
+    key, cfg, out = args
+    save_bank(Path(out), key, bank_job(cfg))
+    return key
+
+
+def _completed(fn, jobs: list, workers: int):
+    """``(index, result)`` of each job as it finishes, on a process pool; a job whose worker
+    died is run again on a new pool (up to :data:`MAX_ATTEMPTS`), then yields
+    ``(index, BrokenProcessPool)``."""
+    from concurrent.futures import as_completed
+
+    from capframe.workers import Pool
+
+    todo = list(range(len(jobs)))
+    if workers <= 1 or len(jobs) <= 1:
+        for i in todo:
+            yield i, fn(jobs[i])
+        return
+    for attempt in range(MAX_ATTEMPTS):
+        broken = []
+        with Pool(min(workers, len(todo))) as pool:
+            futures = {pool.submit(fn, jobs[i]): i for i in todo}
+            for f in as_completed(futures):
+                try:
+                    result = f.result()
+                except BrokenProcessPool as exc:
+                    broken.append((futures[f], exc))
+                    continue
+                yield futures[f], result
+        if not broken:
+            return
+        todo = sorted(i for i, _ in broken)
+        if attempt == MAX_ATTEMPTS - 1:
+            for i, exc in broken:
+                yield i, exc
+
+
+def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict:
+    """Pre-train the missing banks, then run every point not finished: ``name -> (status,
+    summary or message)``."""
+    results: dict[str, tuple[str, object]] = {}
+    need = {k: c for k, c in banks(plans).items() if not bank_path(out, k).is_file()}
+    if need:
+        progress.phase("pre-training", len(need))
+        if len(need) == 1:  # one bank: its pre-training takes every worker
+            (key, cfg), = need.items()
+            save_bank(out, key, bank_job(cfg, workers))
+            progress.advance()
+        else:
+            for _i, key in _completed(_local_bank, [(k, c, str(out)) for k, c in
+                                                    need.items()], workers):
+                if isinstance(key, BaseException):
+                    raise key
+                progress.advance()
+    todo = []
+    for p in plans:
+        run = out / "runs" / p.point.name
+        if p.cfg is None:
+            results[p.point.name] = ("failed", p.error)
+        elif (s := done_summary(run)) is not None:
+            results[p.point.name] = ("ok", s)
+        else:
+            todo.append(p)
+    progress.phase("points", len(plans), done=len(plans) - len(todo))
+    jobs = [(p.cfg, _bank_file(out, p), str(out / "runs" / p.point.name)) for p in todo]
+    for i, res in _completed(_local_point, jobs, workers):
+        if isinstance(res, BaseException):
+            res = ("failed", f"its worker process died {MAX_ATTEMPTS} times "
+                             "(killed by the system, out of memory?)")
+        results[todo[i].point.name] = res
+        progress.advance(note=f"{describe(todo[i].point)}: {res[0]}")
+    return results

@@ -1,0 +1,91 @@
+"""From a sweep file to the work: each point's config loaded and checked, and the banks to
+pre-train (one per distinct pre-training config, shared by every point that has it)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import attrs
+
+from capframe.errors import ConfigError
+from capframe.sweep.spec import Point, Sweep, describe
+
+
+@attrs.frozen
+class PointPlan:
+    point: Point
+    cfg: object | None
+    """The point's :class:`capframe.config.ExperimentConfig`; None when it failed to load."""
+    error: str = ""
+    bank_key: str = ""
+    """Which pre-trained bank it uses (``DIR/banks/KEY.bank.npz``); empty with its own
+    ``pretrain.bank``."""
+
+
+def bank_key(cfg) -> str:
+    """Points with the same task and parameters, learner and parameters, pre-training
+    section and seed share one bank (what :func:`capframe.experiment.bank_meta` checks
+    when the bank is loaded, plus what pre-training draws from)."""
+    from capframe.experiment import bank_meta
+
+    pretrain = attrs.asdict(cfg.pretrain)
+    pretrain.pop("bank")
+    blob = json.dumps({"meta": bank_meta(cfg), "seed": cfg.seed, "pretrain": pretrain},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _unknown_key(problem: str, keys) -> str | None:
+    """The swept or fixed key an 'unknown key' problem is about, if any."""
+    for key in keys:
+        if problem.startswith(f"{key}:") and "unknown key" in problem:
+            return key
+        head = key.split(".")
+        for n in range(1, len(head)):
+            if problem.startswith(f"{'.'.join(head[:n])}:") and "unknown" in problem:
+                return key
+    return None
+
+
+def plan(sweep: Sweep, registry=None) -> list[PointPlan]:
+    """Load every point's config. A key no config has, or a problem every point hits, is
+    the sweep file's (ConfigError: nothing starts); a problem only some points hit fails
+    those points alone (they are recorded as failed in sweep.csv)."""
+    from capframe.config import load_config
+
+    keys = tuple(dict.fromkeys(k for p in sweep.points for k in p.overrides))
+    plans, sweep_problems, failed = [], [], 0
+    for point in sweep.points:
+        try:
+            cfg = load_config(sweep.base, registry, overrides=point.overrides)
+        except ConfigError as exc:
+            failed += 1
+            for problem in exc.problems:
+                key = _unknown_key(problem, keys)
+                if key is not None:
+                    sweep_problems.append(f"{key}: no such key in {sweep.base.name} "
+                                          f"({problem})")
+            plans.append(PointPlan(point, None, f"config: {'; '.join(exc.problems)}"))
+            continue
+        plans.append(PointPlan(point, cfg, "",
+                               "" if cfg.pretrain.bank else bank_key(cfg)))
+    if failed == len(plans) and not sweep_problems:
+        sweep_problems = [f"every point fails; {describe(plans[0].point)}: {plans[0].error}"]
+    if sweep_problems:
+        raise ConfigError(list(dict.fromkeys(sweep_problems)), source=sweep.source)
+    return plans
+
+
+def banks(plans: list[PointPlan]) -> dict[str, object]:
+    """bank key -> the config of the first point that uses it (what pre-trains it)."""
+    out: dict[str, object] = {}
+    for p in plans:
+        if p.cfg is not None and p.bank_key and p.bank_key not in out:
+            out[p.bank_key] = p.cfg
+    return out
+
+
+def bank_path(out: Path, key: str) -> Path:
+    return Path(out) / "banks" / f"{key}.bank.npz"

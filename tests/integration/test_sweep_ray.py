@@ -1,0 +1,122 @@
+"""``capframe sweep --executor ray``: the same sweep.csv as the local executor, on a Ray
+started by the sweep and on a head started with ``ray start --head`` (reached through
+--address), also when a Ray worker process is killed mid-sweep; an address with nothing
+there fails fast. Every Ray here runs on loopback and is stopped by the test."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from capframe.errors import ConfigError
+from capframe.sweep import run_sweep
+
+ray = pytest.importorskip("ray")
+
+from test_sweep import GRID, ROOT, cli, sweep_file  # noqa: E402
+
+RAY = str(Path(sys.executable).parent / "ray")
+
+
+@pytest.fixture(scope="module")
+def local(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("local")
+    path = sweep_file(tmp, GRID)
+    run_sweep(path, tmp / "out", workers=2, plots=False)
+    return path, tmp / "out"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def head(tmp_path_factory):
+    """A Ray head on loopback with 2 CPUs, started as a user would, stopped at the end."""
+    port = _free_port()
+    temp = tmp_path_factory.mktemp("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    start = subprocess.run([RAY, "start", "--head", "--node-ip-address=127.0.0.1",
+                            f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                            f"--temp-dir={temp}", "--disable-usage-stats"],
+                           capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert start.returncode == 0, start.stderr + start.stdout
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120, env=env)
+
+
+def test_ray_gives_the_local_executors_sweep_csv(local, tmp_path):
+    path, local_out = local
+    result = run_sweep(path, tmp_path / "ray", executor="ray", workers=2, plots=False)
+    assert not result.failed
+    assert (tmp_path / "ray" / "sweep.csv").read_bytes() == (local_out / "sweep.csv").read_bytes()
+    for bank in (local_out / "banks").iterdir():
+        assert (tmp_path / "ray" / "banks" / bank.name).read_bytes() == bank.read_bytes()
+    for run in ("p000-s0", "p001-s1"):
+        for name in ("returns.csv", "estimates.csv", "summary.json"):
+            mine = (tmp_path / "ray" / "runs" / run / name).read_bytes()
+            theirs = (local_out / "runs" / run / name).read_bytes()
+            if name == "summary.json":  # its wall times differ
+                import json
+
+                mine, theirs = (json.loads(x) for x in (mine, theirs))
+                mine.pop("wall_time_s"), theirs.pop("wall_time_s")
+            assert mine == theirs, (run, name)
+
+
+def _kill_one_point_task(stop: threading.Event, killed: list) -> None:
+    """SIGKILL the first Ray worker seen running a point (its title: ray::_point_task)."""
+    while not stop.is_set() and not killed:
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if cmd.startswith(b"ray::_point_task"):
+                os.kill(int(pid), signal.SIGKILL)
+                killed.append(int(pid))
+                return
+        time.sleep(0.05)
+
+
+def test_a_head_reached_through_address_survives_a_killed_worker(local, head, tmp_path):
+    path, local_out = local
+    stop, killed = threading.Event(), []
+    killer = threading.Thread(target=_kill_one_point_task, args=(stop, killed), daemon=True)
+    killer.start()
+    try:
+        res = cli(path, "--out", tmp_path / "out", "--executor", "ray", "--address", head,
+                  "--no-plots")
+    finally:
+        stop.set()
+        killer.join(5)
+    assert res.returncode == 0, res.stderr
+    assert killed, "no point task was seen running, so none was killed"
+    assert (tmp_path / "out" / "sweep.csv").read_bytes() == (local_out / "sweep.csv").read_bytes()
+
+
+def test_an_address_with_nothing_there_fails_fast(tmp_path, local):
+    path, _ = local
+    port = _free_port()
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="no Ray head answers there"):
+        run_sweep(path, tmp_path / "a", executor="ray", address=f"127.0.0.1:{port}")
+    assert time.monotonic() - t0 < 30  # "within a few seconds", generous on a loaded machine
+    with pytest.raises(ConfigError, match="expected auto or HOST:PORT"):
+        run_sweep(path, tmp_path / "b", executor="ray", address="nowhere")
+    with pytest.raises(ConfigError, match="needs --executor ray"):
+        run_sweep(path, tmp_path / "c", address="127.0.0.1:6379")
