@@ -20,6 +20,7 @@ import numpy as np
 from capframe import seeding
 from capframe.agent import AGENTS, PROBE_MIN_INFORMATIVENESS
 from capframe.lockstep.estimator import BatchedSessions
+from capframe.lockstep.learners import runs_learner
 from capframe.lockstep.tape import Uniforms
 
 
@@ -42,15 +43,12 @@ class _Runs:
         self.sess_rows = np.flatnonzero(self.kind > 0)
         self.sess_of = np.full(n, -1, dtype=np.intp)
         self.sess_of[self.sess_rows] = np.arange(len(self.sess_rows))
-        learner = bank.initial_policy(cfg.experiment.init)
-        q0 = learner.table
-        self.q = np.tile(q0, (n, 1, 1))
-        self.alpha, self.gamma = learner.alpha, learner.gamma
+        self.learner, q0, bank = runs_learner(cfg, bank, self.ident)
         self.n_states, self.n_actions = q0.shape
         self.sessions = None
         if len(self.sess_rows):
             template = make_session(cfg, tasks[self.sess_rows[0]], bank,
-                                    initial_policy=learner.copy())
+                                    initial_policy=bank.initial_policy(cfg.experiment.init))
             self.sessions = BatchedSessions(template, bank, len(self.sess_rows),
                                             self.n_states, q0)
         self.enabled = np.ones((n, self.n_actions), dtype=bool)
@@ -178,7 +176,7 @@ class Engine:
         r = self.r
         s = r.state[rows]
         explored = r.agent_u.take(rows) < self._epsilon(rows)
-        a = _greedy(r.q[rows, s], r.enabled[rows])
+        a = _greedy(r.learner.values(rows, s), r.enabled[rows])
         ex = np.flatnonzero(explored)
         if len(ex):
             a[ex] = self._explore(rows[ex], s[ex])
@@ -195,10 +193,7 @@ class Engine:
         if len(srows):
             self._observe(rows[srows], s[srows], a[srows], explored[srows],
                           enabled_then[srows], s2[srows], rew[srows], term[srows])
-        nxt = np.where(r.enabled[rows], r.q[rows, s2], -np.inf).max(axis=1)
-        target = np.where(term, rew, rew + r.gamma * nxt)
-        old = r.q[rows, s, a]
-        r.q[rows, s, a] = old + r.alpha * (target - old)
+        r.learner.update(rows, s, a, rew, s2, term, r.enabled[rows])
         self._end_episodes(rows, s2, term | trunc)
 
     def _observe(self, rows, s, a, explored, enabled, s2, rew, term) -> None:
@@ -222,6 +217,8 @@ class Engine:
         r.episode[ended] += 1
         finished = ended[r.episode[ended] >= r.episodes]
         r.active[finished] = False
+        if len(finished):
+            r.learner.retire(finished)
         again = ended[r.episode[ended] < r.episodes]
         if len(again):
             r.state[again] = r.vec.reset(again, r.env_u)

@@ -29,13 +29,15 @@ def engine_problems(cfg, task) -> list[str]:
     """Why the lock-step engine cannot run ``cfg`` (empty: it can). ``task``: an instance
     of the config's task with a fixed person."""
     problems = []
+    dqn = cfg.learner.name == "dqn"
     if cfg.learner.name != "tabular-q":
-        problems.append(f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q")
+        problems += dqn_problems(cfg, task) if dqn else [
+            f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q and dqn"]
     from capframe.lockstep.compiled import available
 
     try:
         path = task.vector_steps([task.combination])
-        if path is None and not available(task):
+        if path is None and (dqn or not available(task)):  # dqn: numpy only
             problems.append(f"task {cfg.task.name!r} has no lock-step path (vector_steps, "
                             "or compiled_steps with numba installed; docs/plugins.md)")
     except Exception as exc:  # a plugin's path that fails is the loop engine's business
@@ -73,6 +75,27 @@ def engine_problems(cfg, task) -> list[str]:
     return problems
 
 
+def dqn_problems(cfg, task) -> list[str]:
+    """What of a ``dqn`` config the lock-step DQN (:mod:`capframe.lockstep.dqn`) lacks."""
+    import torch
+
+    from capframe.lockstep.dqn import MAX_ACTIONS, TABLE_LIMIT
+
+    p, out = cfg.learner.params, []
+    if p.ensemble > 1:
+        out.append("learner 'dqn' with ensemble > 1: the lock-step engine runs one network "
+                   "per policy")
+    if p.device == "cuda" or (p.device == "auto" and torch.cuda.is_available()):
+        out.append(f"learner.device = {p.device!r}: the lock-step DQN runs on the CPU")
+    if task.action_space.n > MAX_ACTIONS:
+        out.append(f"{task.action_space.n} actions: the lock-step DQN holds at most "
+                   f"{MAX_ACTIONS}")
+    if getattr(task, "n_discrete_states", 0) > TABLE_LIMIT:
+        out.append(f"{task.n_discrete_states} states: the lock-step DQN reads the bank's "
+                   f"values of every state and stops at {TABLE_LIMIT}")
+    return out
+
+
 def choose_engine(cfg, task, n_runs: int, log) -> str:
     """``"loop"``, ``"lockstep"`` (numpy) or ``"compiled"`` (numba, where installed and the
     task has a compiled path): ``engine = "lockstep"`` on a config it does not cover is a
@@ -95,7 +118,7 @@ def choose_engine(cfg, task, n_runs: int, log) -> str:
     elif n_runs < AUTO_RUNS:
         log(f"engine: loop ({n_runs} runs; lock-step pays from {AUTO_RUNS})")
         return "loop"
-    kind = "compiled" if available(task) else "lockstep"
+    kind = "compiled" if available(task) and cfg.learner.name == "tabular-q" else "lockstep"
     log(f"engine: {'compiled lock-step' if kind == 'compiled' else 'lock-step'} "
         f"({n_runs} runs together)")
     return kind
