@@ -34,6 +34,37 @@ def available(task) -> bool:
     return getattr(task, "compiled_steps", lambda: None)() is not None
 
 
+def validity_table(task, n_states: int) -> np.ndarray:
+    """``(n_states, n_actions)`` bool: the actions valid in each state index
+    (``valid_actions``, None: all), every action where the task declares no validity."""
+    n_actions = task.action_space.n
+    table = np.ones((n_states, n_actions), np.bool_)
+    if getattr(task, "has_action_validity", False):
+        for s in range(n_states):
+            valid = task.valid_actions(s)
+            if valid is not None:
+                table[s] = False
+                table[s, list(valid)] = True
+    return table
+
+
+def validity_problem(task, name: str) -> str | None:
+    """Why the lock-step engines cannot model ``task``'s action validity (None: they can,
+    or it declares none). Only the compiled engine models it, for valid actions listed in
+    ascending order (the order in which a probe weighs the masked ones)."""
+    if not getattr(task, "has_action_validity", False):
+        return None
+    if not available(task):
+        return (f"task {name!r} declares action validity, which only the compiled lock-step "
+                "engine models (numba and the task's compiled_steps); the numpy one does not")
+    for s in range(int(getattr(task, "n_discrete_states", 0) or 0)):
+        valid = task.valid_actions(s)
+        if valid is not None and list(valid) != sorted(valid):
+            return (f"task {name!r}: valid_actions({s}) = {tuple(valid)!r} is not in "
+                    "ascending order, which the compiled lock-step engine assumes")
+    return None
+
+
 _NO_OUTCOME = (0, 1, np.zeros(1, np.int64), np.zeros((1, 1)), np.zeros(0), np.zeros((1, 1)),
                np.zeros(1, np.bool_), np.zeros(0), np.zeros(0), 1.0, 0.5, 0.5, False, 1)
 _NO_POLICY = (0, np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1)), 1.0, 0.5)
@@ -135,8 +166,9 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
     n_rec = np.ones(n, np.int64)
     finals = np.zeros((n, 2), np.int64)
     kinds = np.array([a for _, _, a in ident], np.int64)
-    shared = (q0, ag, (path.ints, path.floats), o, pol, se,
-              np.ascontiguousarray(bank.tabular), np.ascontiguousarray(info, float))
+    tables = (path.ints, path.floats, validity_table(tasks[0], q0.shape[0]))
+    shared = (q0, ag, tables, o, pol, se, np.ascontiguousarray(bank.tabular),
+              np.ascontiguousarray(info, float))
     per_run = (kinds, states, env_mts, ag_mts)
     outs = (returns, rec_n, rec_m, n_rec, finals)
     _run_slices(kernel, per_run, shared, outs, path, threads)
@@ -174,7 +206,8 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
             st[0] = task.combination  # the person of the seeded reset
         learner = make_learner(cfg, task)
         q = np.ascontiguousarray(learner.table)
-        args = (st, path.ints, path.floats, state_of(task._rng),
+        args = (st, path.ints, path.floats, validity_table(task, q.shape[0]),
+                state_of(task._rng),
                 state_of(seeding.python_rng(cfg.seed, seeding.PRETRAIN, slot, 1)), q,
                 np.zeros(q.shape[0], np.int64),
                 (float(episodes), p.epsilon_start, p.epsilon_end, learner.alpha,
@@ -188,5 +221,5 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
         counts = OutcomeCounts(n)
         counts.counts = {(c, s, a, s2, r, bool(t)): k for (c, s, a, s2, t), r, k in
                          zip(keys.tolist(), rewards.tolist(), n_seen.tolist())}
-        out.append((combo, {"q": args[5], "visits": args[6]}, counts))
+        out.append((combo, {"q": args[6], "visits": args[7]}, counts))
     return out

@@ -6,7 +6,9 @@ Each run is :func:`capframe.agent.run_online` statement for statement: the same 
 the same streams (:mod:`capframe.lockstep.mt`), epsilon-greedy with probing and advice, the
 session's batches, the outcome and policy terms in step order, the joint model's
 ``_update_small`` (change step, shift by the maximum, ``log(fsum(exp))``), the mask and the
-Q-learning update. ``math`` here is libm, as in CPython; only the marginals' sum and the
+Q-learning update. Every choice, bootstrap and policy term is among the actions both enabled
+and valid (a table per state, all valid for a task without validity), a probe among the
+masked valid ones, as in ``rollout``. ``math`` here is libm, as in CPython; only the marginals' sum and the
 policy source's (numpy) sigmoid can round differently.
 """
 
@@ -74,13 +76,26 @@ def _uniform(u, enabled) -> int:
 
 
 @njit(cache=True)
-def _probe(s, enabled, marg, req, info, mt) -> int:
-    """``capframe.agent._probe`` (no validity): -1 where no masked action is worth it."""
+def _choices(out, enabled, valid) -> np.ndarray:
+    """``out`` set to the actions both enabled and valid (``rollout``'s choices), or the
+    valid ones where the mask leaves none (the robot must act)."""
+    n = 0
+    for a in range(len(out)):
+        out[a] = enabled[a] and valid[a]
+        n += out[a]
+    if n == 0:
+        out[:] = valid
+    return out
+
+
+@njit(cache=True)
+def _probe(s, enabled, valid, marg, req, info, mt) -> int:
+    """``capframe.agent._probe``: a masked and valid action; -1 where none is worth it."""
     n_a, k = req.shape
     top = -1.0
     any_masked = False
     for a in range(n_a):
-        if not enabled[a]:
+        if valid[a] and not enabled[a]:
             any_masked = True
             top = max(top, info[s, a])
     if not any_masked or top < 0.05:
@@ -88,7 +103,7 @@ def _probe(s, enabled, marg, req, info, mt) -> int:
     weights = np.zeros(n_a)
     total = 0.0
     for a in range(n_a):
-        if enabled[a]:
+        if enabled[a] or not valid[a]:
             continue
         p = 1.0
         for j in range(k):
@@ -100,7 +115,7 @@ def _probe(s, enabled, marg, req, info, mt) -> int:
     u = uniform(mt) * total
     last = -1
     for a in range(n_a):
-        if enabled[a]:
+        if enabled[a] or not valid[a]:
             continue
         last = a
         u -= weights[a]
@@ -240,9 +255,10 @@ def _policy(acc, s, a, enabled, last, mode, table, q, q0, temperature, mixture, 
 
 
 @njit(cache=True)
-def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt) -> int:
-    """An exploratory action: probe, advice (``rlc-kexp``), else uniform (``ctr``: probes
-    and advice taken, updated)."""
+def _explore(s, kind, enabled, choices, valid, q_bank, est, marg, req, info, ctr, ag, mt
+             ) -> int:
+    """An exploratory action: probe (among the masked valid actions), advice (``rlc-kexp``),
+    else uniform among ``choices`` (``ctr``: probes and advice taken, updated)."""
     probe, probe_decay, advice, advice_decay = ag[3], ag[4], ag[5], ag[6]
     n_a = len(enabled)
     if kind > 0 and probe > 0.0:
@@ -250,17 +266,17 @@ def _explore(s, kind, enabled, q_bank, est, marg, req, info, ctr, ag, mt) -> int
         for b in range(n_a):
             n_on += enabled[b]
         if n_on < n_a and uniform(mt) * (1.0 + ctr[0] / probe_decay) < probe:
-            a = _probe(s, enabled, marg, req, info, mt)
+            a = _probe(s, enabled, valid, marg, req, info, mt)
             if a < 0:
-                return _uniform(uniform(mt), enabled)
+                return _uniform(uniform(mt), choices)
             ctr[0] += 1
             return a
     if kind == 2:
         p = advice * (1.0 - ctr[1] / advice_decay) if ctr[1] < advice_decay else 0.0
         if p > 0.0 and uniform(mt) < p:
             ctr[1] += 1
-            return _greedy(q_bank[est, s], enabled)
-    return _uniform(uniform(mt), enabled)
+            return _greedy(q_bank[est, s], choices)
+    return _uniform(uniform(mt), choices)
 
 
 @njit(cache=True)
@@ -310,10 +326,11 @@ def _full(cnt, explored, observe_all, l) -> bool:
 def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se, bank_q,
              info, rec, reset, step) -> float:
     """One episode of one run (``rollout``'s loop body with ``_Estimation.observe``); its
-    return. Tuples are unpacked here, once per episode, never per step."""
-    ints, floats = task
+    return. Tuples are unpacked here, once per episode, never per step. ``ch`` holds the
+    choices in ``s`` (enabled and valid), ``nxt`` those in ``s2`` after the step's update."""
+    ints, floats, valid = task
     rec_n, rec_m, n_rec = rec
-    acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last = sv
+    acc, seen, logp, marg, enabled, cnt, seen_o, seen_sa, novel, last, ch, nxt = sv
     (o_kind, n_codes, codes, counts, pools, totals, has, novel_pool, rewards, o_alpha,
      lapse, keep, adapt, n_actions) = o
     mode, table, pq, q0, temperature, mixture = pol
@@ -322,12 +339,14 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
     alpha, gamma = ag[7], ag[8]
     s = reset(st, ints, floats, env_mt)
     g = 0.0
+    _choices(ch, enabled, valid[s])
     while True:
         explored = uniform(ag_mt) < eps
         if explored:
-            a = _explore(s, kind, enabled, bank_q, cnt[3], marg, req, info, ctr, ag, ag_mt)
+            a = _explore(s, kind, enabled, ch, valid[s], bank_q, cnt[3], marg, req, info, ctr,
+                         ag, ag_mt)
         else:
-            a = _greedy(q[s], enabled)
+            a = _greedy(q[s], ch)
         s2, r, term, trunc = step(st, ints, floats, a, env_mt)
         g += r
         if kind > 0 and (observe_all or not explored):
@@ -340,8 +359,8 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
                              totals, has, novel_pool, rewards, o_alpha, lapse, keep, adapt,
                              n_actions, seen_o, seen_sa, novel)
                 else:
-                    # the mask is still the one of choice time: it changes only in _flush
-                    _policy(acc[i], s, a, enabled, last, mode, table, pq, q0, temperature,
+                    # the choices of choice time (the mask changes only in _flush)
+                    _policy(acc[i], s, a, ch, last, mode, table, pq, q0, temperature,
                             mixture, req)
             if _full(cnt, explored, observe_all, l):
                 cnt[3] = _flush(acc, seen, logp, marg, enabled, weights, h, stationary, bits,
@@ -349,17 +368,19 @@ def _episode(run, st, env_mt, ag_mt, q, eps, kind, sv, ctr, ag, task, o, pol, se
                 cnt[4] += 1
                 if cnt[4] % every == 0:
                     n_rec[run] = _record(rec_n[run], rec_m[run], n_rec[run], cnt[0], marg)
-        target = r if term else r + gamma * q[s2][_greedy(q[s2], enabled)]
+        _choices(nxt, enabled, valid[s2])  # the learner bootstraps among these
+        target = r if term else r + gamma * q[s2][_greedy(q[s2], nxt)]
         q[s, a] += alpha * (target - q[s, a])
         if term or trunc:
             return g
-        s = s2
+        s, ch, nxt = s2, nxt, ch
 
 
 def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, info,
             returns, rec_n, rec_m, n_rec, finals, reset, step):
     """Every run (one per ``kinds`` entry) to its last episode: ``returns[run, episode]``,
     the records ``rec_n``/``rec_m`` (``n_rec`` each) and ``finals`` (pair count, updates).
+    ``task = (ints, floats, valid)``: the path's tables and the action validity per state.
     Compiled by :func:`runner` for the argument types at hand (``reset`` and ``step`` as
     first-class functions of :data:`RESET_SIGNATURE` / :data:`STEP_SIGNATURE`, so that the
     compiled code is cached on disk whatever task it runs)."""
@@ -376,7 +397,8 @@ def run_all(kinds, states, env_mts, ag_mts, q0, ag, task, o, pol, se, bank_q, in
               se[12].copy(), se[13].copy() if kind > 0 else np.ones(q0.shape[1], np.bool_),
               np.array([0, 0, 0, se[14], 0], dtype=np.int64), np.zeros(o[2].shape[0]),
               np.zeros(q0.shape[0] * q0.shape[1]), novel,
-              np.full(q0.shape[0], -1, dtype=np.int64))
+              np.full(q0.shape[0], -1, dtype=np.int64), np.empty(q0.shape[1], np.bool_),
+              np.empty(q0.shape[1], np.bool_))
         ctr = np.zeros(2)
         for ep in range(episodes):
             eps = ag[0] if ag[1] < 0.0 else ag[0] + min(1.0, ep / ag[2]) * (ag[1] - ag[0])
@@ -394,31 +416,30 @@ _KEY = types.Tuple((types.int64, types.int64, types.int64, types.int64, types.fl
 """A transition count's key: combination, s, a, s', reward, terminated."""
 
 
-def pretrain_one(st, ints, floats, env_mt, ag_mt, q, visits, schedule, reset, step):
+def pretrain_one(st, ints, floats, valid, env_mt, ag_mt, q, visits, schedule, reset, step):
     """Pre-training of one policy (:func:`capframe.agent.pretrain_policy` on a
     :class:`~capframe.outcomes.RecordingTask`): ``schedule = (episodes, epsilon_start,
-    epsilon_end, alpha, gamma)``; ``q`` and ``visits`` are updated in place. Returns the
+    epsilon_end, alpha, gamma)``; ``q`` and ``visits`` are updated in place; every choice
+    and bootstrap among the valid actions (``valid``, per state). Returns the
     transition counts as ``(keys (n, 5): c, s, a, s', terminated; rewards; counts)``.
     Compiled by :func:`pretrainer`."""
     episodes, e0, e1, alpha, gamma = schedule
-    n_a = q.shape[1]
-    every = np.ones(n_a, np.bool_)
     counts = Dict.empty(key_type=_KEY, value_type=types.int64)
     for ep in range(int(episodes)):
         eps = e0 + (e1 - e0) * (ep / max(1, int(episodes) - 1))
         s = reset(st, ints, floats, env_mt)
         while True:
             if uniform(ag_mt) < eps:
-                a = int(uniform(ag_mt) * n_a)
+                a = _uniform(uniform(ag_mt), valid[s])  # int(u * n_a) where all are valid
             else:
-                a = _greedy(q[s], every)
+                a = _greedy(q[s], valid[s])
             s2, r, term, trunc = step(st, ints, floats, a, env_mt)
             key = (st[0], s, a, s2, r, term)
             counts[key] = counts.get(key, 0) + 1
             if term:
                 target = r
             else:
-                target = r + gamma * q[s2][_greedy(q[s2], every)]
+                target = r + gamma * q[s2][_greedy(q[s2], valid[s2])]
             q[s, a] += alpha * (target - q[s, a])
             visits[s] += 1
             if term or trunc:
