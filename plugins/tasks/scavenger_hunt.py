@@ -367,6 +367,13 @@ class ScavengerHuntTask(Task):
     def valid_actions(self, state_index: int):
         return self._valid[state_index]
 
+    def compiled_steps(self):
+        """The compiled lock-step path (:mod:`capframe_plugins.tasks.scavenger_hunt_kernel`),
+        or None without numba."""
+        from capframe.lockstep.compiled import optional_kernel
+
+        return optional_kernel("capframe_plugins.tasks.scavenger_hunt_kernel", self)
+
     # -- gymnasium side ---------------------------------------------------------------------
     def observation(self) -> np.ndarray:
         f = self.found

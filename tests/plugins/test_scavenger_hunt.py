@@ -5,6 +5,7 @@ standard errors on seeded draws)."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import math
 import random
 import re
@@ -410,7 +411,9 @@ def test_conformance_kit_passes():
     spec = capframe.get_registry().get("task", "scavenger-hunt")
     assert spec.gym_id == "capframe/ScavengerHunt-v0"
     report = check_task(spec, n_steps=1000)
-    assert len(report) == 8
+    compiled = importlib.util.find_spec("numba") is not None  # its compiled path is checked
+    assert len(report) == 8 + compiled
+    assert compiled == any("lock-step" in line for line in report)
 
 
 # ------------------------------------------------------------------------------------------
