@@ -48,15 +48,17 @@ def validity_table(task, n_states: int) -> np.ndarray:
     return table
 
 
-def validity_problem(task, name: str) -> str | None:
-    """Why the lock-step engines cannot model ``task``'s action validity (None: they can,
-    or it declares none). Only the compiled engine models it, for valid actions listed in
-    ascending order (the order in which a probe weighs the masked ones)."""
+def validity_problem(task, name: str, numpy_only: bool = False) -> str | None:
+    """Why the lock-step engine cannot model ``task``'s action validity (None: it can, or
+    the task declares none). Only the compiled engine models it (not for ``numpy_only``, a
+    learner only the numpy engine runs), for valid actions listed in ascending order (the
+    order in which a probe weighs the masked ones)."""
     if not getattr(task, "has_action_validity", False):
         return None
-    if not available(task):
+    if numpy_only or not available(task):
         return (f"task {name!r} declares action validity, which only the compiled lock-step "
-                "engine models (numba and the task's compiled_steps); the numpy one does not")
+                "engine models (tabular-q, numba and the task's compiled_steps); the numpy "
+                "one does not")
     for s in range(int(getattr(task, "n_discrete_states", 0) or 0)):
         valid = task.valid_actions(s)
         if valid is not None and list(valid) != sorted(valid):

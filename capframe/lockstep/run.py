@@ -33,7 +33,7 @@ def engine_problems(cfg, task) -> list[str]:
     if cfg.learner.name != "tabular-q":
         problems += dqn_problems(cfg, task) if dqn else [
             f"learner {cfg.learner.name!r}: the lock-step engine runs tabular-q and dqn"]
-    from capframe.lockstep.compiled import available
+    from capframe.lockstep.compiled import available, validity_problem
 
     try:
         path = task.vector_steps([task.combination])
@@ -43,9 +43,9 @@ def engine_problems(cfg, task) -> list[str]:
     except Exception as exc:  # a plugin's path that fails is the loop engine's business
         problems.append(f"task {cfg.task.name!r}: its lock-step path raised "
                         f"{type(exc).__name__}: {exc}")
-    if getattr(task, "has_action_validity", False):
-        problems.append(f"task {cfg.task.name!r} declares action validity, which the "
-                        "lock-step engine does not model yet")
+    validity = validity_problem(task, cfg.task.name, numpy_only=dqn)  # compiled: models it
+    if validity:
+        problems.append(validity)
     for ev in cfg.evidence:
         if not ev.enabled:
             continue
