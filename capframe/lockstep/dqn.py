@@ -39,10 +39,10 @@ CLIP_EPS = 1e-6
 TABLE_LIMIT = 65536
 """Tasks of at most this many states keep the target networks' values of every state (as
 the dqn learner does), refreshed at each target sync."""
-MAX_ACTIONS = 62
-"""Actions at most: each transition's next-state mask is kept as the bits of one int64."""
 TINY = float(np.finfo(np.float32).tiny)
 """The smallest normal float32."""
+MAX_ACTIONS = 62
+"""Actions at most: each transition's next-state mask is kept as the bits of one int64."""
 SAMPLE_BLOCK = 256
 """Minibatches of uniforms drawn per network at a refill of its stream."""
 
@@ -78,6 +78,7 @@ class StackedMLP:
         self.layers, self.tlayers, self.glayers = (self._views(t) for t in
                                                    (self.theta, self.theta_t, self.grad))
         self.rows = torch.arange(n)
+        self._step = torch.zeros((), dtype=torch.float32)
 
     def _stacked(self, flat) -> np.ndarray:
         """Per-network flat rows ``(N, P)`` -> the stacked layout (each block ``(N, ...)``)."""
@@ -167,15 +168,21 @@ class StackedMLP:
             for wb in self.glayers:
                 for t in wb:
                     t.mul_(scale.view(-1, 1, 1))
-        b1, b2 = BETAS
         self.t = t = self.t + 1
-        self.m1.lerp_(g, 1.0 - b1)
+        b1, b2 = BETAS
+        fused = getattr(torch, "_fused_adam_", None)
+        if fused is not None:  # torch.optim.Adam's arithmetic in one pass over the stack
+            self._step.fill_(t)
+            fused([self.theta], [g], [self.m1], [self.m2], [], [self._step], amsgrad=False,
+                  lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=ADAM_EPS,
+                  maximize=False)
+            return
+        self.m1.lerp_(g, 1.0 - b1)  # network.Adam's steps (a torch without the fused one)
         self.m2.mul_(b2).addcmul_(g, g, value=1.0 - b2)
-        # sqrt of a denormal is slow on x86; below the smallest normal float it cannot
-        # move ``+ ADAM_EPS`` anyway (the result is the same bits)
-        denom = torch.clamp_min(self.m2, TINY).sqrt_().div_((1.0 - b2 ** t) ** 0.5
-                                                             ).add_(ADAM_EPS)
-        self.theta.addcdiv_(self.m1, denom, value=-self.lr / (1.0 - b1 ** t))
+        # sqrt of a denormal is slow on x86; below the smallest normal float it cannot move
+        # ``+ ADAM_EPS`` (the same bits)
+        denom = torch.clamp_min(self.m2, TINY).sqrt_().div_((1.0 - b2 ** t) ** 0.5)
+        self.theta.addcdiv_(self.m1, denom.add_(ADAM_EPS), value=-self.lr / (1.0 - b1 ** t))
 
     def sync_target(self) -> None:
         self.theta_t.copy_(self.theta)

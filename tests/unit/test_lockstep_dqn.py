@@ -27,8 +27,10 @@ def _nets(features, n=4, clip=0.5):
     return [DQN(50, 5, p, features) for p in params]
 
 
-@pytest.mark.parametrize("one_hot", [False, True])
-def test_the_stacked_network_is_n_separate_networks(one_hot):
+@pytest.mark.parametrize("one_hot,fused", [(False, True), (True, True), (False, False)])
+def test_the_stacked_network_is_n_separate_networks(one_hot, fused, monkeypatch):
+    if not fused:  # the Adam by hand, for a torch without the fused one
+        monkeypatch.delattr(torch, "_fused_adam_", raising=False)
     rng = np.random.default_rng(0)
     feats = None if one_hot else rng.normal(size=(50, 7)).astype(np.float32)
     nets = _nets(feats)
