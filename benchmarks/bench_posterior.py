@@ -1,6 +1,7 @@
 """Posterior update plus marginals of the joint model: the implementation before the fast
-path (commit 3bc4cc7, loaded from git into a temporary module) against the current one,
-side by side in one process.
+path (commit 3bc4cc7, or ``--baseline REV``, loaded from git into a temporary module) against
+the current one, side by side in one process, and the targets of issue 14 (k = 8 within
+10 µs, k = 16 within 1 ms).
 
 How it is measured: one ``update(ll)`` followed by reading ``marginals``, timed with
 ``time.perf_counter``; the reported number is the minimum over many repeats (the machine is
@@ -13,6 +14,7 @@ with the same ``k``, ``n_combinations`` and ``bits``. Peak memory: ``tracemalloc
 
     python benchmarks/bench_posterior.py            # k = 2 .. 20, peak memory at k = 20
     python benchmarks/bench_posterior.py --k24      # also peak memory at k = 24 (~1 GB)
+    python benchmarks/bench_posterior.py --baseline 0ad2ec4 --ks 8,16   # against another commit
 """
 
 from __future__ import annotations
@@ -32,14 +34,16 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE = "3bc4cc7"
+TARGETS_US = {8: 10.0, 16: 1000.0}
+"""Issue 14's targets for update + marginals, microseconds."""
 sys.path.insert(0, str(ROOT))
 
 from capframe.capabilities import CapabilitySpace  # noqa: E402
 from capframe_plugins.models.joint import JointCapabilityModel as New  # noqa: E402
 
 
-def _old_class():
-    src = subprocess.run(["git", "show", f"{BASELINE}:plugins/models/joint.py"], cwd=ROOT,
+def _old_class(rev: str = BASELINE):
+    src = subprocess.run(["git", "show", f"{rev}:plugins/models/joint.py"], cwd=ROOT,
                          check=True, capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp()) / "joint_before_fast_path.py"
     path.write_text(src)
@@ -112,19 +116,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--k24", action="store_true", help="also peak memory at k = 24")
     ap.add_argument("--ks", default="2,4,8,12,16,20")
+    ap.add_argument("--baseline", default=BASELINE, help="the commit to compare against")
     args = ap.parse_args()
-    old = _old_class()
+    old = _old_class(args.baseline)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"numpy {np.__version__}, python {platform.python_version()}")
-    print("update + marginals, min over repeats, microseconds")
+    print(f"update + marginals, min over repeats, microseconds (before: {args.baseline})")
     print(f"{'k':>3} {'change_rate':>11} {'repeats':>8} {'before':>11} {'now':>10} {'ratio':>7}")
+    now = {}
     for k in (int(x) for x in args.ks.split(",")):
         for h in (0.0, 1e-4):
             reps = _repeats(k)
             t_old = _time(old, k, h, max(2, reps // 3) if k >= 16 else reps)
-            t_new = _time(New, k, h, reps)
+            t_new = now[k, h] = _time(New, k, h, reps)
             print(f"{k:>3} {h:>11g} {reps:>8} {t_old:>11.1f} {t_new:>10.1f} "
                   f"{t_old / t_new:>6.1f}x")
+    for (k, h), t in now.items():
+        if k in TARGETS_US:
+            goal = TARGETS_US[k]
+            print(f"target k = {k}, change_rate {h:g}: <= {goal:g} µs, now {t:.1f} µs: "
+                  f"{'met' if t <= goal else 'NOT met'}")
     print("peak memory (tracemalloc, construction + one update, change_rate 1e-4)")
     print(f"  k = 20: before {_peak_mb(old, 20):.0f} MB, now {_peak_mb(New, 20):.0f} MB")
     if args.k24:
