@@ -1,54 +1,64 @@
 """Replicate an experiment over seeds and pool its estimates (docs/results/dqn.md,
-"Replicates").
+"Replicates"): a ``capframe sweep`` over seeds, and a table pooling the seeds' runs.
 
 One run of a config is one seed: one pre-trained bank and one set of online trials. How
 often an estimate ends right can depend on the bank as much as on the learner (measured
 for navigation: the share of runs that keep a present capability moves by 0.4 between
 banks of one learner), so a comparison between learners needs several seeds.
 
-* ``run CONFIG --seeds 0 1 2 --trials 10 --out DIR``: ``capframe run`` of CONFIG once per
-  seed (top-level ``seed`` set, ``experiment.trials`` set if given) into
-  ``DIR/<config stem>-s<seed>``; a seed whose ``summary.json`` is there is skipped, so an
-  interrupted replication resumes. ``--set key=value`` overrides as in ``capframe run``.
-* ``table RUN_DIR [RUN_DIR ...]``: a Markdown table pooling the runs' ``summary.json``,
-  grouped by the name before ``-s<seed>``: per agent, the mean early return (mean over
-  seeds and its range) and, for each capability, the pooled share of runs whose marginal
-  ends on the right side of d when the person lacks it and when they have it, with the
-  lowest and highest share of one seed.
+* ``run CONFIG --seeds 0 1 2 --trials 10 --out DIR``: writes the sweep file
+  ``DIR/<config stem>.sweep.toml`` (the config as its base, the seeds, ``experiment.trials``
+  and ``--set key=value`` in its ``[set]``) and runs it with ``capframe sweep`` into
+  ``DIR/<config stem>`` (``--resume`` when that folder holds it already, so an interrupted
+  replication finishes). The same as ``capframe sweep DIR/<stem>.sweep.toml --out
+  DIR/<stem>``.
+* ``table SWEEP_DIR [SWEEP_DIR ...]``: a Markdown table pooling each sweep's runs'
+  ``summary.json``, one group per sweep folder (and point): per agent, the mean early
+  return (mean over seeds and its range) and, for each capability, the pooled share of runs
+  whose marginal ends on the right side of d when the person lacks it and when they have
+  it, with the lowest and highest share of one seed.
 
 Run: ``python experiments/replicates.py run configs/navigation-dqn-paper.toml --seeds 0 1 2 3 4
---trials 10 --out runs/rep && python experiments/replicates.py table runs/rep/*-s*``.
+--trials 10 --out runs/rep && python experiments/replicates.py table runs/rep/navigation-dqn-paper``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import time
 from collections import defaultdict
 from pathlib import Path
 
 
-def run(config: str, seeds, trials: int, out: Path, workers: int, overrides) -> None:
-    from capframe.config import load_config
-    from capframe.experiment import run_experiment
+def sweep_text(config: str, seeds, trials: int, overrides) -> str:
+    """The sweep file of a replication: the config, its seeds, what ``[set]`` fixes."""
+    from capframe.sweep.spec import flatten
+
+    sets = flatten(dict(overrides))  # an inline-table value as dotted keys
+    if trials:
+        sets["experiment.trials"] = trials
+    lines = [f"base = {json.dumps(str(Path(config).resolve()))}",
+             f"seeds = {json.dumps(list(seeds))}", "[set]"]
+    lines += [f"{json.dumps(k)} = {json.dumps(v)}" for k, v in sets.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run(config: str, seeds, trials: int, out: Path, workers: int, overrides) -> Path:
+    from capframe.sweep import run_sweep
 
     stem = Path(config).stem
-    for seed in seeds:
-        target = out / f"{stem}-s{seed}"
-        if (target / "summary.json").is_file():
-            print(f"{target}: done before, skipped")
-            continue
-        sets = dict(overrides)
-        sets["seed"] = seed
-        if trials:
-            sets["experiment.trials"] = trials
-        cfg = load_config(config, overrides=sets)
-        t0 = time.perf_counter()
-        run_experiment(cfg, target, workers=workers, resume=(target / "parts" / "config.sha256").is_file(),
-                       plots=False, log=lambda m: None)
-        print(f"{target}: {time.perf_counter() - t0:.1f} s")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{stem}.sweep.toml"
+    path.write_text(sweep_text(config, seeds, trials, overrides))
+    target = out / stem
+    t0 = time.perf_counter()
+    result = run_sweep(path, target, workers=workers, resume=(target / "sweep.json").is_file(),
+                       plots=False)
+    if result.failed:
+        raise SystemExit("failed: " + "; ".join(result.failed))
+    print(f"{target}: {time.perf_counter() - t0:.1f} s")
+    return target
 
 
 def _cells(summary: dict) -> dict[str, dict[str, tuple[float, int]]]:
@@ -69,13 +79,19 @@ def _cells(summary: dict) -> dict[str, dict[str, tuple[float, int]]]:
 
 def table(dirs) -> str:
     groups: dict[str, list[dict]] = defaultdict(list)
-    for d in dirs:
-        d = Path(d)
-        m = re.fullmatch(r"(.*)-s(\d+)", d.name)
-        if not m or not (d / "summary.json").is_file():
-            raise SystemExit(f"{d}: not a finished replicate (want NAME-s<seed> holding "
-                             "summary.json)")
-        groups[m.group(1)].append(json.loads((d / "summary.json").read_text()))
+    for d in map(Path, dirs):
+        if not (d / "sweep.json").is_file():
+            raise SystemExit(f"{d}: not a replication (want a sweep folder holding "
+                             "sweep.json, as `replicates.py run` writes)")
+        plan = json.loads((d / "sweep.json").read_text())
+        single = len({p["name"].rsplit("-s", 1)[0] for p in plan["points"]}) == 1
+        for p in plan["points"]:
+            summary = d / "runs" / p["name"] / "summary.json"
+            if not summary.is_file():
+                raise SystemExit(f"{summary}: missing; finish the sweep first (run again)")
+            point = p["name"].rsplit("-s", 1)[0]
+            groups[d.name if single else f"{d.name}/{point}"].append(
+                json.loads(summary.read_text()))
     caps: list[str] = []
     rows = []
     for name, summaries in sorted(groups.items()):

@@ -139,7 +139,7 @@ def _local_bank(args):
     return key
 
 
-def _completed(fn, jobs: list, workers: int):
+def _completed(fn, jobs: list, workers: int, log=lambda m: None):
     """``(index, result)`` of each job as it finishes, on a process pool; a job whose worker
     died is run again on a new pool (up to :data:`MAX_ATTEMPTS`), then yields
     ``(index, BrokenProcessPool)``."""
@@ -166,7 +166,10 @@ def _completed(fn, jobs: list, workers: int):
         if not broken:
             return
         todo = sorted(i for i, _ in broken)
-        if attempt == MAX_ATTEMPTS - 1:
+        if attempt < MAX_ATTEMPTS - 1:
+            log(f"a worker process died (killed by the system, out of memory?); running "
+                f"its pool's {len(todo)} unfinished job(s) again")
+        else:
             for i, exc in broken:
                 yield i, exc
 
@@ -184,7 +187,8 @@ def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict
             progress.advance()
         else:
             for _i, key in _completed(_local_bank, [(k, c, str(out)) for k, c in
-                                                    need.items()], workers):
+                                                    need.items()], workers,
+                                  progress.log):
                 if isinstance(key, BaseException):
                     raise key
                 progress.advance()
@@ -199,7 +203,7 @@ def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict
             todo.append(p)
     progress.phase("points", len(plans), done=len(plans) - len(todo))
     jobs = [(p.cfg, _bank_file(out, p), str(out / "runs" / p.point.name)) for p in todo]
-    for i, res in _completed(_local_point, jobs, workers):
+    for i, res in _completed(_local_point, jobs, workers, progress.log):
         if isinstance(res, BaseException):
             res = ("failed", f"its worker process died {MAX_ATTEMPTS} times "
                              "(killed by the system, out of memory?)")

@@ -98,11 +98,12 @@ def _seeds(data: dict, problems: list[str]) -> list[int | None]:
 def _grid(data: dict, problems: list[str]) -> tuple[tuple[str, ...], list[dict[str, Any]]]:
     """The swept keys and one overrides dict per point."""
     has_grid, has_points = "grid" in data, "points" in data
-    if has_grid == has_points:
-        problems.append("a sweep file has exactly one of [grid] (a table of lists: their "
-                        "product) or [[points]] (a list of tables of overrides)"
-                        + ("; it has both" if has_grid else "; it has neither"))
+    if has_grid and has_points:
+        problems.append("a sweep file has one of [grid] (a table of lists: their product) "
+                        "or [[points]] (a list of tables of overrides); it has both")
         return (), []
+    if not has_grid and not has_points:
+        return (), [{}]  # the base config alone, once per seed (replicates)
     if has_grid:
         grid = data["grid"]
         if not isinstance(grid, Mapping):

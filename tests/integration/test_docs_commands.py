@@ -61,6 +61,18 @@ ELSEWHERE = {
     "capframe check task doorbell":
         ("tests/integration/test_plugin_guide.py::test_guide_task_registers_and_passes_the_kit",
          "the guide's task only exists once the guide's files are written"),
+    "capframe sweep sweeps/threshold.toml --out runs/threshold --executor ray":
+        ("tests/integration/test_sweep_ray.py::test_ray_gives_the_local_executors_sweep_csv",
+         "starts a Ray of its own (seconds) and compares it with the local executor"),
+    "capframe sweep sweeps/threshold.toml --out runs/threshold --executor ray --address auto":
+        ("tests/integration/test_sweep_ray.py::test_a_head_reached_through_address_survives_a_killed_worker",
+         "needs a running Ray head: the test starts one on loopback and reaches it by address"),
+    "ray start --head --port=6379 --num-cpus=16":
+        ("tests/integration/test_sweep_ray.py::test_a_head_reached_through_address_survives_a_killed_worker",
+         "its fixture starts a head so, on loopback, on a free port, and stops it"),
+    "ray start --address=HEAD_IP:6379 --num-cpus=16":
+        ("tests/integration/test_sweep_ray.py::test_a_head_reached_through_address_survives_a_killed_worker",
+         "a second machine; the test's head is one node on loopback"),
     "capframe run my.toml --out runs/my":
         ("tests/integration/test_example_plugin.py::test_the_guide_alone_makes_an_installable_plugin",
          "runs an experiment with the guide's plugin by name"),
@@ -119,7 +131,7 @@ def test_the_tests_named_in_elsewhere_exist():
 def _runnable(command: str) -> bool:
     words = shlex.split(command)
     if words[0] == "capframe":
-        return words[1] in {"run", "pretrain", "plot", "plugins", "check"}
+        return words[1] in {"run", "pretrain", "plot", "plugins", "check", "sweep"}
     return words[0] == "python" and words[1].startswith("experiments/")
 
 
@@ -140,6 +152,27 @@ def _shrink(src: Path, dst: Path) -> None:
                ("learner", "train_freq"): 16}.get((section, key))  # DQN: fewer gradient steps
         out.append(f"{key} = {new}" if new is not None else line)
     dst.write_text("\n".join(out) + "\n")
+
+
+def _shrink_sweep(src: Path, dst: Path) -> None:
+    """A copy of a sweep file (its base: the shrunk config of the same name) with its
+    first seed and at most two values of each key (two points of a list)."""
+    import json
+
+    data = tomllib.loads(src.read_text())
+    lines = [f"base = {json.dumps(data['base'])}"]
+    if "seeds" in data:
+        lines.append(f"seeds = {json.dumps(data['seeds'][:1])}")
+    for table in ("set", "grid"):
+        if table in data:
+            lines.append(f"[{table}]")
+            lines += [f"{json.dumps(k)} = {json.dumps(v[:2] if table == 'grid' else v)}"
+                      for k, v in data[table].items()]
+    for point in data.get("points", [])[:2]:
+        lines.append("[[points]]")
+        lines += [f"{json.dumps(k)} = {json.dumps(v)}" for k, v in point.items()]
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    dst.write_text("\n".join(lines) + "\n")
 
 
 def _load_script(path: Path):
@@ -167,6 +200,9 @@ def _execute(command: str, work: Path, monkeypatch) -> None:
     for w in words:
         if w.startswith("configs/"):
             w = str(work / w)  # the shrunk copy
+        elif w.startswith("sweeps/"):
+            _shrink_sweep(ROOT / w, work / w)  # its base: ../configs/, shrunk
+            w = str(work / w)
         if any(ch in w for ch in "*?"):
             args += sorted(glob.glob(w)) or [w]
         else:

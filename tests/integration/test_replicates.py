@@ -20,19 +20,21 @@ def test_runs_per_seed_resume_and_pool(tmp_path, capsys):
     for s in sets:
         args += ["--set", s]
     mod.main(args)
-    dirs = sorted(tmp_path.glob("navigation-quick-s*"))
-    assert [d.name for d in dirs] == ["navigation-quick-s0", "navigation-quick-s1"]
+    sweep = tmp_path / "navigation-quick"
+    dirs = sorted((sweep / "runs").iterdir())
+    assert [d.name for d in dirs] == ["p000-s0", "p000-s1"]
     manifests = [json.loads((d / "manifest.json").read_text()) for d in dirs]
-    assert [m["config"]["seed"] for m in manifests] == [0, 1]
-    assert all(m["config"]["experiment"]["trials"] == 2 for m in manifests)
-    banks = [(d / "bank.npz").read_bytes() for d in dirs]
-    assert banks[0] != banks[1]  # each seed pre-trains its own bank
-    capsys.readouterr()
-    mod.main(args)  # done before: skipped
-    assert capsys.readouterr().out.count("skipped") == 2
+    assert [m["resolved"]["seed"] for m in manifests] == [0, 1]
+    assert all(m["resolved"]["experiment"]["trials"] == 2 for m in manifests)
+    assert all(m["resolved"]["pretrain"]["episodes"] == 20 for m in manifests)
+    banks = [b.read_bytes() for b in sorted((sweep / "banks").glob("*.bank.npz"))]
+    assert len(banks) == 2 and banks[0] != banks[1]  # each seed pre-trains its own bank
+    before = (sweep / "sweep.csv").read_bytes()
+    mod.main(args)  # done before: resumed, nothing run again, the same table
+    assert (sweep / "sweep.csv").read_bytes() == before
 
     summaries = [json.loads((d / "summary.json").read_text()) for d in dirs]
-    out = mod.table([str(d) for d in dirs])
+    out = mod.table([str(sweep)])
     row = next(line for line in out.splitlines() if "`rlc`" in line)
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:3] == ["`navigation-quick`", "`rlc`", "2"]
@@ -49,5 +51,5 @@ def test_runs_per_seed_resume_and_pool(tmp_path, capsys):
 def test_table_refuses_what_is_not_a_replicate(tmp_path):
     mod = experiment_scripts.load("replicates")
     (tmp_path / "other").mkdir()
-    with pytest.raises(SystemExit, match="NAME-s<seed>"):
+    with pytest.raises(SystemExit, match="not a replication"):
         mod.table([str(tmp_path / "other")])

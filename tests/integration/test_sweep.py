@@ -70,7 +70,6 @@ def cli(*args, timeout=300):
     ('seeds = [0, 0]\n[grid]\n"agent.prior" = [0.5]\n', "repeats a seed"),
     ('seeds = ["a"]\n[grid]\n"agent.prior" = [0.5]\n', "seeds: expected a non-empty list"),
     ('[[points]]\n"agent.prior" = 0.5\n[grid]\n"agent.prior" = [0.5]\n', "it has both"),
-    ('', "it has neither"),
     ('colour = 1\n[grid]\n"agent.prior" = [0.5]\n', "colour: unknown key"),
     ('[set]\n"agent.prior" = 0.4\n[grid]\n"agent.prior" = [0.5]\n', "both swept and in [set]"),
     ('[grid]\nseed = [1, 2]\n', "the seed is swept by seeds"),
@@ -108,6 +107,12 @@ def test_points_grid_and_seeds_make_the_runs(tmp_path):
                                           "seed": 1}
     nested = load_sweep(sweep_file(tmp_path, "[grid.agent]\nthreshold = [0.3, 0.7]\n", "n.toml"))
     assert nested.keys == ("agent.threshold",) and len(nested.points) == 2
+
+
+def test_seeds_alone_replicate_the_base_config(tmp_path):
+    sweep = load_sweep(sweep_file(tmp_path, "seeds = [4, 5]\n"))
+    assert sweep.keys == () and [p.name for p in sweep.points] == ["p000-s4", "p000-s5"]
+    assert [p.overrides for p in sweep.points] == [{"seed": 4}, {"seed": 5}]
 
 
 def test_an_unknown_override_key_stops_the_sweep_before_it_starts(tmp_path):
@@ -210,6 +215,44 @@ def test_resume_refuses_another_sweep_and_start_refuses_a_used_folder(finished, 
     with pytest.raises(ConfigError, match="is not empty"):
         run_sweep(other, tmp_path / "used")
     assert (tmp_path / "used" / "notes.txt").read_text() == "mine"
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def test_a_killed_local_worker_is_run_again_and_the_table_is_the_same(finished, tmp_path):
+    import os
+    import signal
+    import time
+
+    path, out, _ = finished
+    target = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "capframe.cli", "sweep", str(path),
+                             "--out", str(target), "--workers", "2", "--no-plots"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    killed = None
+    deadline = time.monotonic() + 240
+    while killed is None and proc.poll() is None and time.monotonic() < deadline:
+        kids = _children(proc.pid)
+        if (target / "runs").is_dir() and kids:  # the points' pool is running
+            os.kill(kids[0], signal.SIGKILL)
+            killed = kids[0]
+        time.sleep(0.05)
+    _stdout, stderr = proc.communicate(timeout=300)
+    assert killed is not None, "the sweep ended before a worker could be killed"
+    assert proc.returncode == 0, stderr
+    assert (target / "sweep.csv").read_bytes() == (out / "sweep.csv").read_bytes()
 
 
 def test_a_point_that_fails_is_recorded_and_the_others_complete(tmp_path):
