@@ -85,6 +85,8 @@ class JointCapabilityModel(CapabilityModel):
         self._small = space.n_combinations <= SMALL_LIMIT
         self._dense = None if self._small else DenseJoint(space.k)
         """Beyond ``SMALL_LIMIT`` combinations: the preallocated numpy path."""
+        if self._dense is not None:
+            self.update = self._dense.update  # its own method: one Python call less per update
         if self._small:
             idx = np.arange(space.n_combinations)
             self._flips = [idx ^ (1 << j) for j in range(space.k)]

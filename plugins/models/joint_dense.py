@@ -15,8 +15,9 @@ Two representations of the same belief, chosen once per :meth:`DenseJoint.restar
   probabilities are read from the last step's ``log(prediction) + evidence - const``.
 
 ``s`` (the sum of ``e``) stays within ``1e+-22``; ``W`` holds the bit sums of ``e``
-(marginals times ``s``). NaN, ``+inf``, evidence above ``_LIFT`` and sums out of
-``1e+-100`` take the careful path, which shifts by the maxima first.
+(marginals times ``s``). NaN, ``+inf``, evidence above ``_LIFT`` and new sums out of
+``(1e-100, 1e100)`` (linear: ``(1e-100, 1e80)``) take the careful path, which shifts by the
+maxima first. Every product is small enough to run on one thread (see ``_SLAB``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ careful path shifts by the evidence's maximum first."""
 _FLOOR = 1e-150
 """The least share of the total the change step must mix into every allowed combination
 for the linear representation (else: the log one)."""
-_LIFT_0D = np.array(_LIFT)
 _F64 = np.dtype(np.float64)
 _max = np.maximum.reduce
 _MNK = 1 << 18
@@ -42,6 +42,9 @@ _MNK = 1 << 18
 GEMV_K = 9
 """Up to this ``k`` the bit sums are one product with a ``(k + 1, 2**k)`` table; beyond it
 two small products over ``e`` seen as a ``(2**hi, 2**lo)`` matrix (no ``(2**k, k)`` table)."""
+CLIP_K = 14
+"""Up to this ``k`` the linear update copies the evidence clipped (one pass); beyond it the
+maximum and a copy are cheaper than numpy's ``minimum`` over that many entries."""
 PAIR_K = 11
 """Up to this ``k`` the change step is ``K_high @ E @ K_low.T``; beyond it 4 bits at a time."""
 _SLAB = 256
@@ -95,8 +98,9 @@ class _Change:
         """``K e`` into ``a`` or ``b`` (the other one: scratch); returns that buffer."""
         if self.pair is not None:
             k_hi, k_lo_t, shape = self.pair
-            np.dot(k_hi, e.reshape(shape), out=b.reshape(shape))
-            np.dot(b.reshape(shape), k_lo_t, out=a.reshape(shape))
+            half = b.reshape(shape)
+            k_hi.dot(e.reshape(shape), out=half)
+            half.dot(k_lo_t, out=a.reshape(shape))
             return a
         cur = e
         for i, (kg, view, axes) in enumerate(self.groups):
@@ -120,10 +124,9 @@ class DenseJoint:
         if k <= GEMV_K:
             self.table = np.vstack([_bit_table(n, k).T, np.ones((1, n))])  # (k + 1, n)
             self.W, self.W2 = np.empty(k + 1), np.empty(k + 1)
-            self.Wk, self.Wk2 = self.W[:k], self.W2[:k]  # the marginals times s
             self.total = k
         else:
-            self.table = self.Wk = self.Wk2 = None
+            self.table = None
             lo = k // 2
             hi = k - lo
             rows = 1 << hi
@@ -159,6 +162,9 @@ class DenseJoint:
             self.linear = forgetting == 0.0 and floor >= _FLOOR
             self.free = (self.pool[0], self.pool[1])
             self.held, self.llc = self.pool[2], (self.pool[3], self.pool[4])
+            self.clip = None
+            if self.linear and self.k <= CLIP_K and self.keep is None:
+                self.clip = np.full(self.n, _LIFT)
 
     def _sums(self, w: np.ndarray, e: np.ndarray, W: np.ndarray) -> float:
         """``e = exp(w)``, its bit sums in ``W``; returns their total."""
@@ -216,7 +222,6 @@ class DenseJoint:
     def _commit(self, s: float) -> None:
         self.e, self.e2 = self.e2, self.e
         self.W, self.W2 = self.W2, self.W
-        self.Wk, self.Wk2 = self.Wk2, self.Wk
         self.s = s
         if not 1e-22 < s < 1e22:
             self._rescale()
@@ -224,20 +229,24 @@ class DenseJoint:
     def _update_linear(self, ll: np.ndarray) -> None:
         """One update of the linear representation: ``e <- (K e) exp(ll)``.
 
-        The evidence is copied clipped at ``_LIFT`` (no ``exp`` overflows). A clipped entry
-        (or ``+inf``) makes the sum at least ``_FLOOR * 1e-22 * e**600 > 1e88`` (the change
-        step's floor): out of the accepted range, so the careful path sees the evidence as
-        it is. With combinations ruled out by the prior (they have no floor) the maximum
-        is checked first instead."""
+        Up to ``CLIP_K`` the evidence is copied clipped at ``_LIFT`` (no ``exp`` overflows;
+        one pass instead of the maximum and a copy). A clipped entry (or ``+inf``) makes the
+        sum at least ``_FLOOR * 1e-22 * e**600 > 1e88`` (the change step's floor): out of
+        the accepted range, so the careful path sees the evidence as it is. Beyond
+        ``CLIP_K``, and with combinations ruled out by the prior (they have no floor), the
+        maximum is checked first instead."""
         a, b = self.free
         pred = self.change.apply(self.e, a, b)
         scratch, llc = b if pred is a else a, self.llc[0]
         if self.keep is not None:
             np.multiply(pred, self.keep, out=pred)  # what the prior rules out stays out
-            if not _max(ll) <= _LIFT:
-                self._careful_linear(pred, scratch, ll)
-                return
-        np.minimum(ll, _LIFT_0D, out=llc)
+        if self.clip is not None:
+            np.minimum(ll, self.clip, out=llc)
+        elif _max(ll) <= _LIFT:
+            np.copyto(llc, ll)
+        else:
+            self._careful_linear(pred, scratch, ll)
+            return
         np.exp(llc, out=self.w)
         np.multiply(pred, self.w, out=self.e2)
         s = self._after(self.e2)
@@ -317,7 +326,7 @@ class DenseJoint:
 
     def marginals(self) -> np.ndarray:
         if self.table is not None:
-            return self.Wk * (1.0 / self.s)
+            return self.W[:self.k] * (1.0 / self.s)
         return np.take(self.W, self.pick) / self.s
 
 

@@ -253,3 +253,25 @@ def test_the_comparison_can_fail():
         ref.update(ll)
     with pytest.raises(AssertionError):
         _agree(model, ref)
+
+
+@pytest.mark.parametrize("k,change_rate", [(8, 0.0), (8, 1e-4), (12, 1e-4), (15, 0.0)])
+def test_a_pickled_or_copied_model_goes_on_like_the_original(k, change_rate):
+    """Every buffer the state refers to survives pickling and ``deepcopy`` (no views that
+    would come back as separate arrays)."""
+    import copy
+    import pickle
+
+    space = _space(k)
+    rng = np.random.default_rng(k)
+    model = JointCapabilityModel(space, space.independent_log_prior(0.6),
+                                 change_rate=change_rate)
+    model.update(rng.normal(size=space.n_combinations))
+    twins = [pickle.loads(pickle.dumps(model)), copy.deepcopy(model)]
+    for _ in range(3):
+        ll = rng.normal(size=space.n_combinations) * 3
+        for m in (model, *twins):
+            m.update(ll)
+    for twin in twins:
+        assert np.array_equal(twin.marginals, model.marginals)
+        assert np.array_equal(twin.log_probabilities, model.log_probabilities)
