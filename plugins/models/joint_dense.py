@@ -133,10 +133,12 @@ class DenseJoint:
             while rows > 1 and rows * (lo + 1) << lo > _MNK:
                 rows >>= 1
             self.shape = ((1 << hi) // rows, rows, 1 << lo)  # slabs, as in _Change
+            if rows == 1 << hi:
+                self.shape = self.shape[1:]  # one slab: a plain product
             self.b_lo = np.hstack([_bit_table(1 << lo, lo), np.ones((1 << lo, 1))])
             self.b_hi = np.vstack([np.ones((1, 1 << hi)), _bit_table(1 << hi, hi).T])
             self.pick = np.array([*range(lo), *((1 + j) * (lo + 1) + lo for j in range(hi))])
-            self.t = np.empty(((1 << hi) // rows, rows, lo + 1))
+            self.t = np.empty((*self.shape[:-1], lo + 1))
             self.W, self.W2 = np.empty((hi + 1, lo + 1)), np.empty((hi + 1, lo + 1))
             self.total = lo
         self.pool = None
@@ -175,8 +177,13 @@ class DenseJoint:
         if self.table is not None:
             self.table.dot(e, out=W)
         else:
-            np.matmul(e.reshape(self.shape), self.b_lo, out=self.t)
-            np.dot(self.b_hi, self.t.reshape(-1, self.t.shape[2]), out=W)
+            t = self.t
+            if t.ndim == 2:
+                np.dot(e.reshape(self.shape), self.b_lo, out=t)
+            else:
+                np.matmul(e.reshape(self.shape), self.b_lo, out=t)
+                t = t.reshape(-1, t.shape[2])
+            np.dot(self.b_hi, t, out=W)
         return W.item(self.total)
 
     def _rescale(self) -> None:
