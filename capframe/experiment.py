@@ -276,11 +276,13 @@ def config_digest(cfg: ExperimentConfig) -> str:
 def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | None = None,
                    resume: bool = False, bank_path: str | Path | None = None,
                    plots: bool = True, force: bool = False, allow_large: bool = False,
-                   log=print, progress=None) -> dict[str, Any]:
+                   log=print, progress=None, only_trials=None) -> dict[str, Any] | None:
     """Pre-train (or load the bank), run every job, write CSVs, manifest, summary and plots.
     The output folder is locked for the whole run; SIGTERM and SIGINT stop the workers and
     raise :class:`capframe.workers.Interrupted`, leaving only complete parts. ``progress``
-    (:mod:`capframe.progress`; default: plain lines through ``log``) follows the jobs."""
+    (:mod:`capframe.progress`; default: plain lines through ``log``) follows the jobs.
+    ``only_trials``: run only these trials' jobs and stop with their parts written (None
+    returned; a sweep's task), for a later ``resume`` that finds them to assemble."""
     t_start = time.perf_counter()
     progress = progress or Plain(write=log)
     workers = workers if workers is not None else cfg.experiment.workers
@@ -317,9 +319,13 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         t1 = time.perf_counter()
         ident = {"config_sha256": digest, "seed": cfg.seed}
         kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
+        if only_trials is not None:
+            jobs = [j for j in jobs if j[0] in only_trials]
         log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
             f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
         done = _run_jobs(cfg, jobs, workers, bank_file, ident, progress, engine)
+        if only_trials is not None:
+            return None
         done.update(kept)
         t_online = time.perf_counter() - t1
         summary, files, t_plots = _results(cfg, rd, bank, done, plots)

@@ -13,7 +13,6 @@ Layout of ``DIR``::
 from __future__ import annotations
 
 import json
-import shutil
 import tempfile
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 from capframe.checkpoint import atomic_write_bytes
 from capframe.errors import CapframeError, ConfigError
 from capframe.sweep.plan import PointPlan, bank_path, banks
-from capframe.sweep.spec import Sweep, describe
+from capframe.sweep.spec import Sweep
 
 SWEEP_FORMAT = "capframe-sweep/1"
 MAX_ATTEMPTS = 3
@@ -65,18 +64,6 @@ def open_sweep_dir(out: Path, sweep: Sweep, plans: list[PointPlan], resume: bool
     atomic_write_bytes(state, json.dumps(record, indent=2, default=str).encode())
 
 
-def install(dest: Path, files: dict[str, bytes]) -> None:
-    """Write a run directory that came back as bytes (Ray): whole, or not at all."""
-    tmp = dest.with_name(f".{dest.name}.incoming")
-    shutil.rmtree(tmp, ignore_errors=True)
-    for rel, data in files.items():
-        target = tmp / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        target.write_bytes(data)
-    shutil.rmtree(dest, ignore_errors=True)
-    tmp.rename(dest)
-
-
 def read_files(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
             if p.is_file() and p.name != ".capframe.lock"}
@@ -108,10 +95,6 @@ def point_job(cfg, bank_file: str | None, out: str, resume: bool) -> tuple[str, 
     return "ok", summary
 
 
-def _bank_file(out: Path, plan: PointPlan) -> str | None:
-    return str(bank_path(out, plan.bank_key)) if plan.bank_key else None
-
-
 def done_summary(run: Path) -> dict | None:
     """The summary of a point finished before (``--resume``), or None."""
     try:
@@ -120,10 +103,10 @@ def done_summary(run: Path) -> dict | None:
         return None
 
 
-def _local_point(args):
-    cfg, bank_file, out = args
-    return point_job(cfg, bank_file, out, resume=(Path(out) / "parts" / "config.sha256"
-                                                   ).is_file())
+def _local_chunk(args):
+    from capframe.sweep.chunks import chunk_job
+
+    return chunk_job(*args)
 
 
 def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
@@ -175,9 +158,10 @@ def _completed(fn, jobs: list, workers: int, log=lambda m: None):
 
 
 def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict:
-    """Pre-train the missing banks, then run every point not finished: ``name -> (status,
-    summary or message)``."""
-    results: dict[str, tuple[str, object]] = {}
+    """Pre-train the missing banks, then run every chunk of trials not on disk and assemble
+    each point once its chunks are in: ``name -> (status, summary or message)``."""
+    from capframe.sweep.chunks import Driver
+
     need = {k: c for k, c in banks(plans).items() if not bank_path(out, k).is_file()}
     if need:
         progress.phase("pre-training", len(need))
@@ -188,25 +172,18 @@ def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict
         else:
             for _i, key in _completed(_local_bank, [(k, c, str(out)) for k, c in
                                                     need.items()], workers,
-                                  progress.log):
+                                      progress.log):
                 if isinstance(key, BaseException):
                     raise key
                 progress.advance()
-    todo = []
-    for p in plans:
-        run = out / "runs" / p.point.name
-        if p.cfg is None:
-            results[p.point.name] = ("failed", p.error)
-        elif (s := done_summary(run)) is not None:
-            results[p.point.name] = ("ok", s)
-        else:
-            todo.append(p)
-    progress.phase("points", len(plans), done=len(plans) - len(todo))
-    jobs = [(p.cfg, _bank_file(out, p), str(out / "runs" / p.point.name)) for p in todo]
-    for i, res in _completed(_local_point, jobs, workers, progress.log):
+    driver = Driver(out, plans, workers)
+    progress.phase("trials", len(driver.chunks))
+    for p in driver.ready:
+        progress.log(driver.assemble(p))
+    jobs = [(p.cfg, driver.bank_file(p), trials) for p, trials in driver.chunks]
+    for i, res in _completed(_local_chunk, jobs, workers, progress.log):
         if isinstance(res, BaseException):
             res = ("failed", f"its worker process died {MAX_ATTEMPTS} times "
                              "(killed by the system, out of memory?)")
-        results[todo[i].point.name] = res
-        progress.advance(note=f"{describe(todo[i].point)}: {res[0]}")
-    return results
+        progress.advance(note=driver.finish(driver.chunks[i][0], *res))
+    return driver.results

@@ -1,8 +1,9 @@
-"""The Ray executor of ``capframe sweep --executor ray``: each bank and each point is a Ray
-task; a point's task waits for its bank's (Ray passes the bank's bytes through its object
-store, pre-trained once and shared by every point that uses it), runs the point in a
-temporary folder on whichever node it lands, and sends the run directory back as bytes, so
-the nodes need no shared file system. A task whose worker process dies is run again by Ray
+"""The Ray executor of ``capframe sweep --executor ray``: each bank and each chunk of a
+point's trials is a Ray task; a chunk's task waits for its bank's (Ray passes the bank's
+bytes through its object store, pre-trained once and shared by every point that uses it),
+runs the trials in a temporary folder on whichever node it lands, and sends their parts
+back as bytes, so the nodes need no shared file system. The sweep's process assembles
+each point (:class:`capframe.sweep.chunks.Driver`). A task whose worker process dies is run again by Ray
 (up to :data:`capframe.sweep.execute.MAX_ATTEMPTS` attempts); a run is deterministic, so its
 result is the same."""
 
@@ -13,10 +14,8 @@ import tempfile
 from pathlib import Path
 
 from capframe.errors import ConfigError
-from capframe.sweep.execute import (MAX_ATTEMPTS, bank_job, done_summary, install,
-                                    point_job, read_files, save_bank)
+from capframe.sweep.execute import MAX_ATTEMPTS, bank_job, save_bank
 from capframe.sweep.plan import PointPlan, bank_path, banks
-from capframe.sweep.spec import describe
 
 CONNECT_TIMEOUT_S = 5.0
 """How long ``--address HOST:PORT`` may take to answer before the sweep gives up."""
@@ -64,14 +63,13 @@ def _bank_task(cfg):
     return bank_job(cfg)
 
 
-def _point_task(cfg, bank_files: dict[str, bytes]):
-    with tempfile.TemporaryDirectory(prefix="capframe-point-") as d:
-        bank = None
+def _chunk_task(cfg, bank_files: dict[str, bytes], trials):
+    from capframe.sweep.chunks import chunk_job
+
+    with tempfile.TemporaryDirectory(prefix="capframe-bank-") as d:
         for name, data in bank_files.items():
             (Path(d) / name).write_bytes(data)
-            bank = bank or str(Path(d) / "bank.npz")
-        status, payload = point_job(cfg, bank, str(Path(d) / "run"), resume=False)
-        return status, payload, read_files(Path(d) / "run") if status == "ok" else {}
+        return chunk_job(cfg, str(Path(d) / "bank.npz"), trials)
 
 
 def _bank_files(path: Path) -> dict[str, bytes]:
@@ -92,30 +90,30 @@ def run_ray(out: Path, plans: list[PointPlan], workers: int, progress, address=N
 
 
 def _run(ray, out: Path, plans: list[PointPlan], progress) -> dict:
+    from capframe.sweep.chunks import Driver
+
     opts = {"num_cpus": 1, "max_retries": MAX_ATTEMPTS - 1}
     bank_task = ray.remote(**opts)(_bank_task)
-    point_task = ray.remote(**opts)(_point_task)
-    results: dict[str, tuple[str, object]] = {}
-    pending: dict = {}
-    refs = {}
+    chunk_task = ray.remote(**opts)(_chunk_task)
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    refs, pending = {}, {}
     for key, cfg in banks(plans).items():
         if bank_path(out, key).is_file():
             refs[key] = ray.put(_bank_files(bank_path(out, key)))
         else:
             refs[key] = bank_task.remote(cfg)
             pending[refs[key]] = ("bank", key)
-    todo = 0
-    for p in plans:
-        if p.cfg is None:
-            results[p.point.name] = ("failed", p.error)
-        elif (s := done_summary(out / "runs" / p.point.name)) is not None:
-            results[p.point.name] = ("ok", s)
-        else:
-            bank = (refs[p.bank_key] if p.bank_key else
-                    ray.put(_bank_files(Path(p.cfg.pretrain.bank))))
-            pending[point_task.remote(p.cfg, bank)] = ("point", p)
-            todo += 1
-    progress.phase("points", len(plans), done=len(plans) - todo)
+    driver = Driver(out, plans, cpus)
+    progress.phase("trials", len(driver.chunks))
+    for p in driver.ready:
+        progress.log(driver.assemble(p))
+    own = {}
+    for p, trials in driver.chunks:
+        if p.bank_key:
+            bank = refs[p.bank_key]
+        else:  # the point's own pretrain.bank, read here once and shipped
+            bank = own.setdefault(p.point.name, ray.put(_bank_files(Path(p.cfg.pretrain.bank))))
+        pending[chunk_task.remote(p.cfg, bank, trials)] = ("chunk", p)
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
         kind, what = pending.pop(ready[0])
@@ -123,14 +121,12 @@ def _run(ray, out: Path, plans: list[PointPlan], progress) -> dict:
             value = ray.get(ready[0])
         except ray.exceptions.RayError as exc:
             if kind == "bank":
-                continue  # its points fail with it, each saying why
-            value = ("failed", f"Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}", {})
+                continue  # its chunks fail with it, each saying why
+            value = ("failed", f"Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}")
         if kind == "bank":
             save_bank(out, what, value)
             continue
-        status, payload, files = value
-        if status == "ok":
-            install(out / "runs" / what.point.name, files)
-        results[what.point.name] = (status, payload)
-        progress.advance(note=f"{describe(what.point)}: {status}")
-    return results
+        if what.bank_key and not bank_path(out, what.bank_key).is_file():
+            save_bank(out, what.bank_key, ray.get(refs[what.bank_key]))  # to assemble
+        progress.advance(note=driver.finish(what, *value))
+    return driver.results

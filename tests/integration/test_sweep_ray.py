@@ -77,7 +77,7 @@ def test_ray_gives_the_local_executors_sweep_csv(local, tmp_path):
 
 
 def _kill_one_point_task(stop: threading.Event, killed: list) -> None:
-    """SIGKILL the first Ray worker seen running a point (its title: ray::_point_task)."""
+    """SIGKILL the first Ray worker seen running a chunk of trials (its title: ray::_chunk_task)."""
     while not stop.is_set() and not killed:
         for pid in os.listdir("/proc"):
             if not pid.isdigit():
@@ -86,7 +86,7 @@ def _kill_one_point_task(stop: threading.Event, killed: list) -> None:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
             except OSError:
                 continue
-            if cmd.startswith(b"ray::_point_task"):
+            if cmd.startswith(b"ray::_chunk_task"):
                 os.kill(int(pid), signal.SIGKILL)
                 killed.append(int(pid))
                 return
@@ -105,7 +105,7 @@ def test_a_head_reached_through_address_survives_a_killed_worker(local, head, tm
         stop.set()
         killer.join(5)
     assert res.returncode == 0, res.stderr
-    assert killed, "no point task was seen running, so none was killed"
+    assert killed, "no chunk task was seen running, so none was killed"
     assert (tmp_path / "out" / "sweep.csv").read_bytes() == (local_out / "sweep.csv").read_bytes()
 
 
