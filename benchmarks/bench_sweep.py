@@ -73,7 +73,7 @@ def first_progress(tmp: Path, sweep_file: Path) -> tuple[float, float]:
     for line in proc.stderr:
         now = time.perf_counter() - t0
         first = first if first is not None else now
-        if "points: " in line and "last: " in line:
+        if "trials: " in line and "last: " in line:
             point = now
             break
     proc.kill()
