@@ -12,8 +12,6 @@ import contextlib
 import hashlib
 import json
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -290,10 +288,10 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
     space = make_task(cfg).capability_space
     size = run_size(cfg, len(combinations(cfg, space)), space.k)
     check_size(size, allow_large)
-    early, episodes = cfg.experiment.early_episodes, cfg.experiment.episodes
-    if early >= episodes:
-        log(f"note: experiment.early_episodes = {early} is not below "
-            f"experiment.episodes = {episodes}: the \"early\" return covers every episode")
+    if cfg.experiment.early_episodes >= cfg.experiment.episodes:
+        log(f"note: experiment.early_episodes = {cfg.experiment.early_episodes} is not below "
+            f"experiment.episodes = {cfg.experiment.episodes}: the \"early\" return covers "
+            "every episode")
     digest = config_digest(cfg)
     with RunDir(out) as rd, stop_on_signals():
         rd.check_start(resume=resume, force=force, keep=[bank_path] if bank_path else ())
@@ -301,10 +299,9 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
         if resume:
             rd.check_same_run(digest, None)
         log(f"this run: {size.describe()}")
-        n_combos = len(combinations(cfg, space))
         engine = choose_engine(  # before pre-training: a config it refuses stops here
-            cfg, make_person(cfg, combinations(cfg, space)[0]),
-            cfg.experiment.trials * n_combos * len(cfg.experiment.agents), log)
+            cfg, make_person(cfg, combinations(cfg, space)[0]), size.jobs * len(
+                cfg.experiment.agents), log)
         t0 = time.perf_counter()
         bank, bank_file = _policy_bank(cfg, rd, bank_path, resume, workers, log, progress)
         bank_digest = sha256_file(bank_file)
@@ -315,8 +312,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
             # before any job runs
             make_session(cfg, make_person(cfg, combinations(cfg, bank.space)[0]), bank)
         rd.start(digest, bank_digest)  # only now, config and bank good, is the folder a run
-        t_pretrain = time.perf_counter() - t0
         t1 = time.perf_counter()
+        t_pretrain = t1 - t0
         ident = {"config_sha256": digest, "seed": cfg.seed}
         kept, jobs = _plan_jobs(cfg, rd, bank.space, ident, resume, log)
         if only_trials is not None:
@@ -328,16 +325,29 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
             return None
         done.update(kept)
         t_online = time.perf_counter() - t1
-        summary, files, t_plots = _results(cfg, rd, bank, done, plots)
-        wall = time.perf_counter() - t_start
-        summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": round(t_pretrain, 2),
-                                  "online": round(t_online, 2), "plots": t_plots,
-                                  "workers": workers, "engine": engine}
-        rd.assemble({**files,
-                     "summary.json": json.dumps(summary, indent=2).encode(),
-                     "manifest.json": json.dumps(manifest(cfg, bank, workers, digest),
-                                                 indent=2, default=str).encode()})
-    log(f"done in {wall:.1f} s (pre-training {t_pretrain:.1f} s, online {t_online:.1f} s)")
+        summary = _finish(cfg, rd, bank, done, plots, digest, {
+            "start": t_start, "pretrain": round(t_pretrain, 2),
+            "online": round(t_online, 2), "workers": workers, "engine": engine})
+    log(f"done in {summary['wall_time_s']['total']:.1f} s (pre-training {t_pretrain:.1f} s, "
+        f"online {t_online:.1f} s)")
+    return summary
+
+
+def _finish(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, plots: bool,
+            digest: str, times: dict) -> dict:
+    """The final files moved into place: CSVs, plots, ``summary.json`` (with the wall
+    times) and ``manifest.json``."""
+    from capframe.provenance import manifest
+
+    summary, files, t_plots = _results(cfg, rd, bank, done, plots)
+    wall = time.perf_counter() - times.pop("start")
+    summary["wall_time_s"] = {"total": round(wall, 2), "pretrain": times["pretrain"],
+                              "online": times["online"], "plots": t_plots,
+                              "workers": times["workers"], "engine": times["engine"]}
+    rd.assemble({**files,
+                 "summary.json": json.dumps(summary, indent=2).encode(),
+                 "manifest.json": json.dumps(manifest(cfg, bank, times["workers"], digest),
+                                             indent=2, default=str).encode()})
     return summary
 
 
@@ -459,38 +469,3 @@ def _results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, pl
 
         plot_all(rd.out, cfg, space, returns, estimates)
     return summary, files, round(time.perf_counter() - t2, 2) if plots else 0.0
-
-
-def manifest(cfg: ExperimentConfig, bank: PolicyBank, workers: int, digest: str) -> dict:
-    from importlib import metadata
-
-    from capframe.plugins import get_registry
-
-    versions = {}
-    for dist in ("capframe", "numpy", "gymnasium", "pluggy", "attrs", "matplotlib", "torch",
-                 "safetensors"):  # optional ones are None when not installed
-        try:
-            versions[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            versions[dist] = None
-    reg = get_registry()
-    return {
-        "config": cfg.raw,
-        "config_file": cfg.source,
-        "config_sha256": digest,
-        "seed": cfg.seed,
-        "seeding": "numpy SeedSequence(root, spawn_key=(purpose, trial, combination[, agent]))",
-        "python": sys.version,
-        "platform": platform.platform(),
-        "versions": versions,
-        "workers": workers,
-        "components": {
-            "task": cfg.task.spec.provider, "learner": cfg.learner.spec.provider,
-            "capability_model": cfg.capability_model.spec.provider,
-            "evidence": [c.spec.provider for c in cfg.evidence],
-        },
-        "plugins": [{"kind": s.kind, "name": s.name, "provider": s.provider}
-                    for s in reg.all()],
-        "bank": bank.meta,
-        "resolved": {**effective_config(cfg), "experiment": attrs.asdict(cfg.experiment)},
-    }

@@ -64,15 +64,9 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
             horizon = min(seq[-1][0] for seq in runs) if runs else 0
             if max_step is not None:
                 horizon = min(horizon, max_step)
+            steps, means = _thin(*_mean_by_step(runs, horizon, space.k))
             for j, name in enumerate(space.names):
-                by_step: dict[int, list[float]] = {}
-                for seq in runs:
-                    for s, marg in seq:
-                        by_step.setdefault(s, []).append(marg[j])
-                steps = np.array(sorted(by_step))
-                steps = steps[steps <= horizon]
-                m = np.array([np.mean(by_step[s]) for s in steps])
-                ax.plot(steps, m, label=f"P({name})")
+                ax.plot(steps, means[:, j], label=f"P({name})")
             ax.set_xscale("symlog", linthresh=100)  # early steps readable, whole run shown
             ax.axhline(threshold, color="k", ls=":", lw=1)
             ax.set_ylim(-0.02, 1.02)
@@ -82,6 +76,35 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
     return _save(fig, out, "estimates.png")
+
+
+def _mean_by_step(runs, horizon: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded steps up to ``horizon`` and, per step, the mean of each marginal over
+    the runs that recorded it: ``(steps, (len(steps), k) means)``."""
+    rows = [(s, *marg) for seq in runs for s, marg in seq if s <= horizon]
+    if not rows:
+        return np.zeros(0, int), np.zeros((0, k))
+    table = np.array(rows, dtype=float)
+    steps, inverse = np.unique(table[:, 0], return_inverse=True)
+    counts = np.bincount(inverse, minlength=len(steps))
+    sums = np.stack([np.bincount(inverse, weights=table[:, 1 + j], minlength=len(steps))
+                     for j in range(k)], axis=1)
+    return steps.astype(int), sums / counts[:, None]
+
+
+MAX_LINE_POINTS = 2000
+"""Points drawn per marginal's line at most: beyond it, log-spaced steps above 100 (the
+symlog axis shows no more; a navigation run records ~12,000 steps per line)."""
+
+
+def _thin(steps: np.ndarray, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if len(steps) <= MAX_LINE_POINTS:
+        return steps, means
+    head = np.flatnonzero(steps <= 100)
+    grid = np.geomspace(max(steps[0], 100), steps[-1], MAX_LINE_POINTS - len(head))
+    tail = np.searchsorted(steps, grid).clip(0, len(steps) - 1)
+    keep = np.unique(np.concatenate([head, tail, [len(steps) - 1]]))
+    return steps[keep], means[keep]
 
 
 def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
