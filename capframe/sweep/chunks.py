@@ -21,7 +21,7 @@ TASKS_PER_CPU = 4
 so that a slow chunk does not leave the other CPUs idle at the end."""
 
 
-def _failure(exc: Exception) -> str:
+def failure_message(exc: Exception) -> str:
     return str(exc) if isinstance(exc, CapframeError) else f"{type(exc).__name__}: {exc}"
 
 
@@ -36,7 +36,7 @@ def chunk_job(cfg, bank_file: str | None, trials: tuple[int, ...]) -> tuple[str,
             run_experiment(cfg, d, workers=1, bank_path=bank_file, plots=False,
                            log=lambda m: None, only_trials=set(trials))
         except Exception as exc:  # noqa: BLE001  (a plugin's failure fails its point alone)
-            return "failed", _failure(exc)
+            return "failed", failure_message(exc)
         return "ok", {k: v for k, v in read_files(Path(d)).items() if k.startswith("parts/")}
 
 
@@ -47,7 +47,8 @@ def split(trials: int, per: int) -> list[tuple[int, ...]]:
 class Driver:
     """The chunks still to run, and what to do with each one that comes back."""
 
-    def __init__(self, out: Path, plans: list[PointPlan], cpus: int):
+    def __init__(self, out: Path, plans: list[PointPlan], cpus: int,
+                 failed_banks: dict[str, str] | None = None):
         from capframe.sweep.execute import done_summary
 
         self.out, self.results, self.chunks = Path(out), {}, []
@@ -57,6 +58,9 @@ class Driver:
         for p in plans:
             if p.cfg is None:
                 self.results[p.point.name] = ("failed", p.error)
+            elif p.bank_key in (failed_banks or {}):
+                self.results[p.point.name] = (
+                    "failed", f"pre-training its bank failed: {failed_banks[p.bank_key]}")
             elif (s := done_summary(self.run_dir(p))) is not None:
                 self.results[p.point.name] = ("ok", s)
             else:

@@ -117,9 +117,15 @@ def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
 
 
 def _local_bank(args):
-    key, cfg, out = args
-    save_bank(Path(out), key, bank_job(cfg))
-    return key
+    """Pre-train and save one bank: ``(key, None)``, or ``(key, message)`` if it failed."""
+    key, cfg, out, workers = args
+    try:
+        save_bank(Path(out), key, bank_job(cfg, workers))
+    except Exception as exc:  # noqa: BLE001  (its points fail, the others go on)
+        from capframe.sweep.chunks import failure_message
+
+        return key, failure_message(exc)
+    return key, None
 
 
 def _completed(fn, jobs: list, workers: int, log=lambda m: None):
@@ -163,20 +169,19 @@ def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict
     from capframe.sweep.chunks import Driver
 
     need = {k: c for k, c in banks(plans).items() if not bank_path(out, k).is_file()}
+    failed = {}
     if need:
         progress.phase("pre-training", len(need))
-        if len(need) == 1:  # one bank: its pre-training takes every worker
-            (key, cfg), = need.items()
-            save_bank(out, key, bank_job(cfg, workers))
-            progress.advance()
-        else:
-            for _i, key in _completed(_local_bank, [(k, c, str(out)) for k, c in
-                                                    need.items()], workers,
-                                      progress.log):
-                if isinstance(key, BaseException):
-                    raise key
-                progress.advance()
-    driver = Driver(out, plans, workers)
+    # one bank: its pre-training takes every worker, here; more: one worker each
+    jobs = [(k, c, str(out), workers if len(need) == 1 else 1) for k, c in need.items()]
+    for i, res in _completed(_local_bank, jobs, 1 if len(need) == 1 else workers,
+                             progress.log):
+        if isinstance(res, BaseException):
+            res = (jobs[i][0], "its worker process died (killed by the system?)")
+        if res[1] is not None:
+            failed[res[0]] = res[1]
+        progress.advance()
+    driver = Driver(out, plans, workers, failed)
     progress.phase("trials", len(driver.chunks))
     for p in driver.ready:
         progress.log(driver.assemble(p))

@@ -266,6 +266,24 @@ def test_a_point_that_fails_is_recorded_and_the_others_complete(tmp_path):
     assert rows[0]["rl.return"] != ""
 
 
+def test_a_bank_that_fails_fails_its_points_alone(tmp_path, monkeypatch):
+    from capframe.sweep import execute
+
+    real = execute.bank_job
+
+    def bank_job(cfg, workers=1):
+        if cfg.seed == 1:
+            raise RuntimeError("the simulator crashed")
+        return real(cfg, workers)
+
+    monkeypatch.setattr(execute, "bank_job", bank_job)
+    result = run_sweep(sweep_file(tmp_path, GRID), tmp_path / "out", workers=1, plots=False)
+    rows = read_csv(tmp_path / "out" / "sweep.csv")
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed"]
+    assert "pre-training its bank failed: RuntimeError: the simulator crashed" in rows[1]["error"]
+    assert len(result.failed) == 2
+
+
 # -- the bootstrap and progress --------------------------------------------------------------
 
 
