@@ -5,7 +5,7 @@ drawing from a copy of the task's own stream (:mod:`capframe.lockstep.mt`) where
 and the answers).
 
 A copy's state is ``int64[13]``: the combination (word 0), 1 for a person drawn at every
-reset, place, target, answer, the distance (a float64 kept bit for bit in word 5), the
+reset, place, target, answer, the distance (a float64's bits in word 5), the
 found bits, t, the layout (the room of each target, words 8 to 11) and the rooms holding a
 ball (bits, word 12). ``ints``: the bit of ``fast``, the bit each target needs to be
 perceived (-1: none), the found bits' factor in the index (1 or 16), the number of
@@ -19,7 +19,9 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from capframe.lockstep.kernel import RESET_SIGNATURE, STEP_SIGNATURE
 from capframe.lockstep.mt import randbelow, uniform
@@ -56,10 +58,29 @@ def compiled(task):
                            max_steps=p.max_steps, initial_state=initial_state)
 
 
+@intrinsic
+def _float(typingctx, bits):
+    """The float64 whose bits are the int64 ``bits`` (an array view at every access cost a
+    third of the step)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return types.float64(types.int64), codegen
+
+
+@intrinsic
+def _bits(typingctx, value):
+    """The bits of the float64 ``value`` as an int64."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return types.int64(types.float64), codegen
+
+
 @njit(cache=True)
 def _index(st, ints, floats) -> int:
     """``ScavengerHuntTask._state_index``."""
-    d = st[5:6].view(np.float64)[0]
+    d = _float(st[5])
     bucket = 0 if d <= 0.0 else (1 if d <= floats[1] else 2)
     n_found = ints[5]
     return ((((st[2] * (sh.SETTLED + 1) + st[3]) * 3 + st[4]) * sh.N_DIST + bucket) * n_found
@@ -82,7 +103,7 @@ def reset(st, ints, floats, mt) -> int:
             balls |= 1 << r
     st[12] = balls
     st[2], st[3], st[4] = 0, 0, sh.NO_ANSWER
-    st[5:6].view(np.float64)[0] = 0.0
+    st[5] = _bits(0.0)
     st[6], st[7] = 0, 0
     return _index(st, ints, floats)
 
@@ -141,16 +162,17 @@ def step(st, ints, floats, action, mt):
         reward, terminated = _settle(st, floats, 0, present, said_yes == present)
     elif action == _REJECT:
         reward, terminated = _settle(st, floats, 2, st[8 + st[3]] == room, True)
-    dist = st[5:6].view(np.float64)
+    dist = _float(st[5])
     if st[0] >> ints[0] & 1:  # the person keeps up, falls behind, or catches up
-        dist[0] = 0.0
+        dist = 0.0
     elif moved_fast:
-        dist[0] += floats[2]
+        dist += floats[2]
     elif not drove:
-        d = dist[0] - floats[3]
-        dist[0] = d if d > 0.0 else 0.0  # max(0.0, d)
+        d = dist - floats[3]
+        dist = d if d > 0.0 else 0.0  # max(0.0, d)
+    st[5] = _bits(dist)
     if drove:
-        far = dist[0] > floats[1]
+        far = dist > floats[1]
         if action == _DRIVE_FAST:
             reward = floats[9] if far else floats[7]
         else:
