@@ -220,11 +220,16 @@ def format_summary(summary: dict) -> str:
               help="Ray only: auto (the running cluster) or HOST:PORT of a Ray head; "
                    "without it a local Ray with --workers CPUs.")
 @click.option("--workers", type=click.IntRange(min=0), default=None,
-              help="Points run at once (0 or unset: one per CPU).")
+              help="Worker processes, each running a chunk of a point's trials at a time "
+                   "(0 or unset: one per CPU; Ray: the CPUs of the local Ray).")
 @click.option("--resume", is_flag=True, help="Finish an interrupted sweep in --out.")
 @click.option("--no-plots", is_flag=True, help="Skip sweep.png.")
+@click.option("--allow-large", is_flag=True,
+              help="Run points even when one's estimated memory exceeds half of this "
+                   "machine's.")
 @QUIET_OPTION
-def sweep(sweep_file, out, executor, address, workers, resume, no_plots, quiet) -> None:
+def sweep(sweep_file, out, executor, address, workers, resume, no_plots, allow_large,
+          quiet) -> None:
     """Run every point of SWEEP_FILE (a base config, overrides, seeds) into --out."""
     from capframe.progress import make_progress
     from capframe.sweep import run_sweep
@@ -235,7 +240,7 @@ def sweep(sweep_file, out, executor, address, workers, resume, no_plots, quiet) 
                           "with --resume to finish",
         lambda: run_sweep(sweep_file, out, executor=executor, workers=workers,
                           address=address, resume=resume, progress=progress,
-                          plots=not no_plots))
+                          plots=not no_plots, allow_large=allow_large))
     click.echo(f"wrote {result.csv}" + (f" and {result.figure}" if result.figure else "")
                + f" ({result.wall_s:.1f} s)")
     if result.failed:

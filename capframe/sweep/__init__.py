@@ -29,7 +29,8 @@ class SweepResult:
 
 def run_sweep(path: str | Path, out: str | Path, *, executor: str = "local",
               workers: int | None = None, address: str | None = None, resume: bool = False,
-              progress=None, plots: bool = True, registry=None) -> SweepResult:
+              progress=None, plots: bool = True, allow_large: bool = False,
+              registry=None) -> SweepResult:
     """Check the sweep file and every point's config (a bad file: ConfigError, nothing
     starts), lock ``out``, pre-train each distinct bank once, run every point not finished,
     then write ``sweep.csv``, ``sweep-aggregate.csv`` and ``sweep.png``."""
@@ -48,22 +49,33 @@ def run_sweep(path: str | Path, out: str | Path, *, executor: str = "local",
     if address is not None and executor != "ray":
         raise ConfigError("--address names a Ray cluster: it needs --executor ray")
     progress = progress or Quiet()
-    sweep: Sweep = load_sweep(path)
-    plans = plan(sweep, registry)
-    workers = workers or os.cpu_count() or 1
     out = Path(out)
+    if resume and not out.is_dir():
+        raise ConfigError(f"--out {out}: no such folder, so no sweep to resume there; drop "
+                          "--resume to start one")
+    if executor == "ray" and address is not None:
+        from capframe.sweep.ray_executor import check_address
+
+        check_address(address)  # before anything is written
+    with stop_on_signals():
+        sweep: Sweep = load_sweep(path)
+        plans = plan(sweep, registry, progress, allow_large)
+    workers = workers or os.cpu_count() or 1
     with RunDir(out), stop_on_signals():
         open_sweep_dir(out, sweep, plans, resume)
-        bad = [p for p in plans if p.cfg is None]
-        progress.log(f"sweep: {len(plans)} runs ({len(plans) - len(bad)} to run"
-                     + (f", {len(bad)} failed their config" if bad else "")
+        bad = sum(p.cfg is None for p in plans)
+        done = sum(p.cfg is not None and (out / "runs" / p.point.name / "summary.json")
+                   .is_file() for p in plans)
+        progress.log(f"sweep: {len(plans)} runs ({len(plans) - bad - done} to run"
+                     + (f", {done} finished before" if done else "")
+                     + (f", {bad} failed their config" if bad else "")
                      + f") on {executor} with {workers} worker(s) -> {out}")
         if executor == "ray":
             from capframe.sweep.ray_executor import run_ray
 
-            results = run_ray(out, plans, workers, progress, address)
+            results = run_ray(out, plans, workers, progress, address, allow_large)
         else:
-            results = run_local(out, plans, workers, progress)
+            results = run_local(out, plans, workers, progress, allow_large)
         header, body = write_tables(out, plans, results, sweep.keys)
         figure = plot_sweep(out, header, body, sweep.keys) if plots else None
     failed = tuple(f"{describe(p.point)}: {results[p.point.name][1]}" for p in plans

@@ -25,7 +25,8 @@ def failure_message(exc: Exception) -> str:
     return str(exc) if isinstance(exc, CapframeError) else f"{type(exc).__name__}: {exc}"
 
 
-def chunk_job(cfg, bank_file: str | None, trials: tuple[int, ...]) -> tuple[str, object]:
+def chunk_job(cfg, bank_file: str | None, trials: tuple[int, ...], allow_large: bool = False
+              ) -> tuple[str, object]:
     """Run ``trials`` of a point: ``("ok", {"parts/NAME": bytes})`` or ``("failed",
     message)``."""
     from capframe.experiment import run_experiment
@@ -34,7 +35,8 @@ def chunk_job(cfg, bank_file: str | None, trials: tuple[int, ...]) -> tuple[str,
     with tempfile.TemporaryDirectory(prefix="capframe-chunk-") as d:
         try:
             run_experiment(cfg, d, workers=1, bank_path=bank_file, plots=False,
-                           log=lambda m: None, only_trials=set(trials))
+                           allow_large=allow_large, log=lambda m: None,
+                           only_trials=set(trials))
         except Exception as exc:  # noqa: BLE001  (a plugin's failure fails its point alone)
             return "failed", failure_message(exc)
         return "ok", {k: v for k, v in read_files(Path(d)).items() if k.startswith("parts/")}
@@ -48,10 +50,11 @@ class Driver:
     """The chunks still to run, and what to do with each one that comes back."""
 
     def __init__(self, out: Path, plans: list[PointPlan], cpus: int,
-                 failed_banks: dict[str, str] | None = None):
+                 failed_banks: dict[str, str] | None = None, allow_large: bool = False):
         from capframe.sweep.execute import done_summary
 
         self.out, self.results, self.chunks = Path(out), {}, []
+        self.allow_large = allow_large
         self.left: dict[str, int] = {}
         self.failed: dict[str, str] = {}
         live = []
@@ -113,5 +116,5 @@ class Driver:
             self.results[name] = ("failed", self.failed[name])
         else:
             self.results[name] = point_job(p.cfg, self.bank_file(p), str(self.run_dir(p)),
-                                           resume=True)
+                                           resume=True, allow_large=self.allow_large)
         return f"{describe(p.point)}: {self.results[name][0]}"

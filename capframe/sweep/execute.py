@@ -51,8 +51,14 @@ def open_sweep_dir(out: Path, sweep: Sweep, plans: list[PointPlan], resume: bool
         return
     others = [p.name for p in out.iterdir() if p.name != ".capframe.lock"]
     if "sweep.json" in others:
-        raise ConfigError(f"--out {out}: holds a sweep already; add --resume to finish it, "
-                          "or choose another --out")
+        try:
+            same = json.loads(state.read_bytes()).get("sweep_sha256") == digest
+        except (OSError, ValueError, AttributeError):
+            same = False
+        raise ConfigError(f"--out {out}: holds this sweep already; add --resume to finish "
+                          "it, or choose another --out" if same else
+                          f"--out {out}: holds another sweep (another sweep file, base "
+                          "config or points); choose another --out")
     if others:
         raise ConfigError(f"--out {out}: is not empty ({', '.join(sorted(others)[:5])}); a "
                           "sweep starts in an empty or new folder")
@@ -81,13 +87,14 @@ def bank_job(cfg, workers: int = 1) -> dict[str, bytes]:
         return read_files(Path(d))
 
 
-def point_job(cfg, bank_file: str | None, out: str, resume: bool) -> tuple[str, object]:
+def point_job(cfg, bank_file: str | None, out: str, resume: bool, allow_large: bool = False
+              ) -> tuple[str, object]:
     """Run one point into ``out``: ``("ok", summary)`` or ``("failed", message)``."""
     from capframe.experiment import run_experiment
 
     try:
         summary = run_experiment(cfg, out, workers=1, resume=resume, bank_path=bank_file,
-                                 plots=False, log=lambda m: None)
+                                 plots=False, allow_large=allow_large, log=lambda m: None)
     except CapframeError as exc:
         return "failed", str(exc)
     except Exception as exc:  # noqa: BLE001  (a plugin's failure fails its point alone)
@@ -107,6 +114,22 @@ def _local_chunk(args):
     from capframe.sweep.chunks import chunk_job
 
     return chunk_job(*args)
+
+
+def bank_usable(out: Path, key: str, cfg, log) -> bool:
+    """Whether ``DIR/banks/KEY`` is there and loads for ``cfg`` (a damaged one is said and
+    pre-trained again: the same config gives the same bytes)."""
+    from capframe.experiment import load_bank
+
+    path = bank_path(out, key)
+    if not path.is_file():
+        return False
+    try:
+        load_bank(cfg, path)
+    except (CapframeError, OSError) as exc:
+        log(f"bank {path.name} does not load ({exc}); pre-training it again")
+        return False
+    return True
 
 
 def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
@@ -163,12 +186,13 @@ def _completed(fn, jobs: list, workers: int, log=lambda m: None):
                 yield i, exc
 
 
-def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict:
+def run_local(out: Path, plans: list[PointPlan], workers: int, progress,
+              allow_large: bool = False) -> dict:
     """Pre-train the missing banks, then run every chunk of trials not on disk and assemble
     each point once its chunks are in: ``name -> (status, summary or message)``."""
     from capframe.sweep.chunks import Driver
 
-    need = {k: c for k, c in banks(plans).items() if not bank_path(out, k).is_file()}
+    need = {k: c for k, c in banks(plans).items() if not bank_usable(out, k, c, progress.log)}
     failed = {}
     if need:
         progress.phase("pre-training", len(need))
@@ -181,11 +205,11 @@ def run_local(out: Path, plans: list[PointPlan], workers: int, progress) -> dict
         if res[1] is not None:
             failed[res[0]] = res[1]
         progress.advance()
-    driver = Driver(out, plans, workers, failed)
+    driver = Driver(out, plans, workers, failed, allow_large)
     progress.phase("trials", len(driver.chunks))
     for p in driver.ready:
         progress.log(driver.assemble(p))
-    jobs = [(p.cfg, driver.bank_file(p), trials) for p, trials in driver.chunks]
+    jobs = [(p.cfg, driver.bank_file(p), trials, allow_large) for p, trials in driver.chunks]
     for i, res in _completed(_local_chunk, jobs, workers, progress.log):
         if isinstance(res, BaseException):
             res = ("failed", f"its worker process died {MAX_ATTEMPTS} times "

@@ -49,28 +49,48 @@ def _unknown_key(problem: str, keys) -> str | None:
     return None
 
 
-def plan(sweep: Sweep, registry=None) -> list[PointPlan]:
+def _point_config(sweep: Sweep, point: Point, registry, allow_large: bool):
+    """The point's config, or ConfigError: the base with the point's overrides, its own
+    ``pretrain.bank`` on disk, its size within this machine's memory."""
+    from capframe.config import load_config
+    from capframe.experiment import combinations, make_task
+    from capframe.sizing import check_size, run_size
+
+    cfg = load_config(sweep.base, registry, overrides=point.overrides)
+    if cfg.pretrain.bank and not Path(cfg.pretrain.bank).is_file():
+        raise ConfigError(f"pretrain.bank: {cfg.pretrain.bank}: no such file")
+    space = make_task(cfg).capability_space
+    check_size(run_size(cfg, len(combinations(cfg, space)), space.k), allow_large)
+    return cfg
+
+
+def plan(sweep: Sweep, registry=None, progress=None, allow_large: bool = False
+         ) -> list[PointPlan]:
     """Load every point's config. A key no config has, or a problem every point hits, is
     the sweep file's (ConfigError: nothing starts); a problem only some points hit fails
     those points alone (they are recorded as failed in sweep.csv)."""
-    from capframe.config import load_config
-
     keys = tuple(dict.fromkeys(k for p in sweep.points for k in p.overrides))
     plans, sweep_problems, failed = [], [], 0
+    if progress is not None:
+        progress.phase("checking the points' configs", len(sweep.points))
     for point in sweep.points:
         try:
-            cfg = load_config(sweep.base, registry, overrides=point.overrides)
+            cfg = _point_config(sweep, point, registry, allow_large)
         except ConfigError as exc:
             failed += 1
-            for problem in exc.problems:
+            problems = [p.replace("--set ", "", 1) for p in exc.problems]  # not a CLI flag here
+            for problem in problems:
                 key = _unknown_key(problem, keys)
                 if key is not None:
                     sweep_problems.append(f"{key}: no such key in {sweep.base.name} "
                                           f"({problem})")
-            plans.append(PointPlan(point, None, f"config: {'; '.join(exc.problems)}"))
-            continue
-        plans.append(PointPlan(point, cfg, "",
-                               "" if cfg.pretrain.bank else bank_key(cfg)))
+            where = f"{exc.source}: " if exc.source else ""
+            plans.append(PointPlan(point, None, f"config: {where}{'; '.join(problems)}"))
+        else:
+            plans.append(PointPlan(point, cfg, "",
+                                   "" if cfg.pretrain.bank else bank_key(cfg)))
+        if progress is not None:
+            progress.advance()
     if failed == len(plans) and not sweep_problems:
         sweep_problems = [f"every point fails; {describe(plans[0].point)}: {plans[0].error}"]
     if sweep_problems:

@@ -53,25 +53,34 @@ class Sweep:
         return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def flatten(table: Mapping, prefix: str = "") -> dict[str, Any]:
+def flatten(table: Mapping, prefix: str = "", problems: list[str] | None = None
+            ) -> dict[str, Any]:
     """``{"agent": {"threshold": [..]}}`` and ``{"agent.threshold": [..]}`` alike ->
-    ``{"agent.threshold": [..]}``."""
-    out = {}
+    ``{"agent.threshold": [..]}``; a key given both ways is a problem (into ``problems``;
+    without it, the later one wins)."""
+    out: dict[str, Any] = {}
     for key, value in table.items():
         dotted = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            out.update(flatten(value, dotted + "."))
-        else:
-            out[dotted] = value
+        inner = flatten(value, dotted + ".", problems) if isinstance(value, Mapping) else \
+            {dotted: value}
+        for k, v in inner.items():
+            if k in out and problems is not None:
+                problems.append(f"{k}: given twice (as a dotted key and in a table); keep one")
+            out[k] = v
     return out
 
 
 def _read(path: Path) -> dict:
     try:
-        if path.stat().st_size > MAX_CONFIG_BYTES:
+        if not path.is_file():
+            raise ConfigError("not a regular file; a sweep file is a TOML text file",
+                              source=str(path))
+        with open(path, "rb") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)  # never more, whatever the file claims
+        if len(data) > MAX_CONFIG_BYTES:
             raise ConfigError(f"the file is over {MAX_CONFIG_BYTES:,} bytes; a sweep file is "
                               "a few lines of TOML", source=str(path))
-        return tomllib.loads(path.read_bytes().decode("utf-8"))
+        return tomllib.loads(data.decode("utf-8-sig"))  # a byte-order mark is harmless
     except OSError as exc:
         raise ConfigError(f"cannot read the sweep file: {exc}", source=str(path)) from None
     except UnicodeDecodeError as exc:
@@ -110,7 +119,7 @@ def _grid(data: dict, problems: list[str]) -> tuple[tuple[str, ...], list[dict[s
             problems.append(f"grid: expected a table of lists, e.g. [grid] "
                             f"\"agent.threshold\" = [0.3, 0.5]; got {type(grid).__name__}")
             return (), []
-        grid = flatten(grid)
+        grid = flatten(grid, problems=problems)
         if not grid:
             problems.append("grid: is empty; name at least one key with a list of values")
         for key, values in grid.items():
@@ -120,6 +129,9 @@ def _grid(data: dict, problems: list[str]) -> tuple[tuple[str, ...], list[dict[s
             elif not values:
                 problems.append(f"grid.{key}: an empty list sweeps nothing; give at least "
                                 "one value")
+            elif len({json.dumps(v, sort_keys=True, default=str) for v in values}) < len(values):
+                problems.append(f"grid.{key}: {values!r} repeats a value; each value is one "
+                                "point (more runs of a point: seeds = [...])")
         if problems:
             return tuple(grid), []
         keys = tuple(grid)
@@ -134,7 +146,7 @@ def _grid(data: dict, problems: list[str]) -> tuple[tuple[str, ...], list[dict[s
         if not isinstance(p, Mapping) or not p:
             problems.append(f"points.{i}: expected a non-empty table of overrides")
             continue
-        flat.append(flatten(p))
+        flat.append(flatten(p, problems=problems))
     keys = tuple(dict.fromkeys(k for p in flat for k in p))
     return keys, flat
 
@@ -161,19 +173,25 @@ def load_sweep(path: str | Path) -> Sweep:
         base_path = (path.parent / base).resolve()
         if not base_path.is_file():
             problems.append(f"base: {base!r} -> {base_path} is not a file")
+        elif base_path == path.resolve():
+            problems.append(f"base: {base!r} is this sweep file itself; name the config "
+                            "(a capframe run config) the points start from")
     fixed = data.get("set", {})
     if not isinstance(fixed, Mapping):
         problems.append(f"set: expected a table of overrides applied to every point, e.g. "
                         f"[set] \"experiment.trials\" = 3; got {type(fixed).__name__}")
         fixed = {}
-    fixed = flatten(fixed)
+    fixed = flatten(fixed, problems=problems)
     seeds = _seeds(data, problems)
     keys, grid = _grid(data, problems)
-    for key in keys:
-        if key in fixed:
-            problems.append(f"{key}: both swept and in [set]; keep one")
+    for key in [*keys, *fixed]:
         if key == "seed" or key.startswith("seed."):
-            problems.append(f"{key}: the seed is swept by seeds = [...], not by a key")
+            where = "[set]" if key in fixed else "a swept key"
+            problems.append(f"{key}: the seed is set by seeds = [...], not as {where}")
+    for key in keys:
+        for other in fixed:
+            if key == other or other.startswith(key + ".") or key.startswith(other + "."):
+                problems.append(f"{key}: both swept and in [set] ({other}); keep one")
     n = len(grid) * len(seeds)
     if n > MAX_POINTS:
         problems.append(f"{len(grid)} points x {len(seeds)} seeds = {n:,} runs; at most "
@@ -182,13 +200,22 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ConfigError(problems, source=str(path))
     points = []
     for (i, swept), seed in itertools.product(enumerate(grid), seeds):
-        overrides = {**fixed, **swept}
+        overrides = _relative_to(path.parent, {**fixed, **swept})
         if seed is not None:
             overrides["seed"] = seed
         name = f"p{i:03d}" + (f"-s{seed}" if seed is not None else "")
         points.append(Point(name, i, seed, swept, overrides))
     return Sweep(str(path), base_path, hashlib.sha256(base_path.read_bytes()).hexdigest(),
                  keys, tuple(points))
+
+
+PATH_KEYS = ("pretrain.bank",)
+"""Override keys that name a file: a relative path is the sweep file's, as ``base`` is."""
+
+
+def _relative_to(folder: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+    return {k: str((folder / v).resolve()) if k in PATH_KEYS and isinstance(v, str) and v
+            and not Path(v).is_absolute() else v for k, v in overrides.items()}
 
 
 def describe(point: Point) -> str:

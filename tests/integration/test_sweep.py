@@ -72,7 +72,14 @@ def cli(*args, timeout=300):
     ('[[points]]\n"agent.prior" = 0.5\n[grid]\n"agent.prior" = [0.5]\n', "it has both"),
     ('colour = 1\n[grid]\n"agent.prior" = [0.5]\n', "colour: unknown key"),
     ('[set]\n"agent.prior" = 0.4\n[grid]\n"agent.prior" = [0.5]\n', "both swept and in [set]"),
-    ('[grid]\nseed = [1, 2]\n', "the seed is swept by seeds"),
+    ('[grid]\nseed = [1, 2]\n', "the seed is set by seeds = [...], not as a swept key"),
+    ('seeds = [0]\n[set]\nseed = 5\n[grid]\n"agent.prior" = [0.5]\n',
+     "seed: the seed is set by seeds = [...], not as [set]"),
+    ('[grid]\n"agent.threshold" = [0.3]\n[grid.agent]\nthreshold = [0.5]\n',
+     "agent.threshold: given twice"),
+    ('[set]\n"agent.threshold" = 0.5\n[grid]\nagent = [{threshold = 0.3}]\n',
+     "agent: both swept and in [set] (agent.threshold)"),
+    ('[grid]\n"agent.prior" = [0.5, 0.5]\n', "repeats a value"),
     ('[grid]\na = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]\nb = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]\n'
      'c = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]\nd = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]\n',
      "at most 10,000"),
@@ -83,11 +90,38 @@ def test_bad_sweep_files_name_the_problem(tmp_path, body, expected):
     assert expected in str(err.value)
 
 
+def test_a_file_that_is_not_a_sweep_file_is_refused_without_reading_it_whole(tmp_path):
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_sweep("/dev/zero")
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_sweep(tmp_path)
+    path = sweep_file(tmp_path, '[grid]\n"agent.prior" = [0.5]\n')
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())  # a byte-order mark is fine
+    assert len(load_sweep(path).points) == 1
+
+
+def test_a_relative_bank_override_is_the_sweep_files(tmp_path, monkeypatch):
+    path = sweep_file(tmp_path, '[set]\n"pretrain.bank" = "bank.npz"\n'
+                                '[grid]\n"agent.prior" = [0.5]\n')
+    monkeypatch.chdir("/")
+    sweep = load_sweep(path)
+    assert sweep.points[0].overrides["pretrain.bank"] == str(tmp_path / "bank.npz")
+    with pytest.raises(ConfigError, match="bank.npz: no such file"):
+        plan(sweep)  # every point has it: the sweep file's problem, before anything starts
+
+
 def test_every_problem_is_listed_at_once(tmp_path):
     path = sweep_file(tmp_path, 'colour = 1\nseeds = "x"\n[grid]\n"agent.prior" = []\n')
     with pytest.raises(ConfigError) as err:
         load_sweep(path)
     assert len(err.value.problems) == 3, err.value.problems
+
+
+def test_a_base_that_is_the_sweep_file_itself_is_named(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('base = "s.toml"\n[grid]\n"agent.prior" = [0.5]\n')
+    with pytest.raises(ConfigError, match="is this sweep file itself"):
+        load_sweep(path)
 
 
 def test_missing_base_is_named(tmp_path):
@@ -121,6 +155,40 @@ def test_an_unknown_override_key_stops_the_sweep_before_it_starts(tmp_path):
     assert res.returncode == 2, res.stderr
     assert "agent.thresold" in res.stderr and "did you mean 'threshold'" in res.stderr
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_a_point_too_large_for_the_machine_fails_unless_allowed(tmp_path):
+    path = sweep_file(tmp_path, '[grid]\n"experiment.episodes" = [40, 1000000000]\n')
+    plans = plan(load_sweep(path))
+    assert plans[0].cfg is not None and plans[1].cfg is None
+    assert "too large for this machine" in plans[1].error and "--allow-large" in plans[1].error
+    assert all(p.cfg is not None for p in plan(load_sweep(path), allow_large=True))
+
+
+def test_resume_where_nothing_is_creates_nothing(tmp_path):
+    with pytest.raises(ConfigError, match="no such folder"):
+        run_sweep(sweep_file(tmp_path, GRID), tmp_path / "nothing", resume=True)
+    assert not (tmp_path / "nothing").exists()
+
+
+def test_a_damaged_bank_is_pre_trained_again(finished, tmp_path):
+    import shutil
+
+    path, out, _ = finished
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    bank = next((copy / "banks").glob("*.bank.npz"))
+    bank.write_bytes(bank.read_bytes()[:100])
+    shutil.rmtree(copy / "runs" / "p000-s0")
+    shutil.rmtree(copy / "runs" / "p000-s1")
+    lines = []
+    from capframe.progress import Plain
+
+    result = run_sweep(path, copy, workers=1, resume=True, plots=False,
+                       progress=Plain(write=lines.append))
+    assert not result.failed, result.failed
+    assert any("does not load" in line and "pre-training it again" in line for line in lines)
+    assert (copy / "sweep.csv").read_bytes() == (out / "sweep.csv").read_bytes()
 
 
 def test_a_problem_every_point_hits_is_the_sweep_files(tmp_path):
@@ -203,9 +271,11 @@ def test_resume_finishes_and_gives_the_same_table(finished, tmp_path):
 
 def test_resume_refuses_another_sweep_and_start_refuses_a_used_folder(finished, tmp_path):
     path, out, _ = finished
-    with pytest.raises(ConfigError, match="holds a sweep already; add --resume"):
+    with pytest.raises(ConfigError, match="holds this sweep already; add --resume"):
         run_sweep(path, out)
     other = sweep_file(tmp_path, GRID.replace("0.7", "0.6"))
+    with pytest.raises(ConfigError, match="holds another sweep .*choose another --out"):
+        run_sweep(other, out)
     with pytest.raises(ConfigError, match="holds another sweep"):
         run_sweep(other, out, resume=True)
     with pytest.raises(ConfigError, match="no sweep to resume"):

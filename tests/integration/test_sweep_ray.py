@@ -120,3 +120,24 @@ def test_an_address_with_nothing_there_fails_fast(tmp_path, local):
         run_sweep(path, tmp_path / "b", executor="ray", address="nowhere")
     with pytest.raises(ConfigError, match="needs --executor ray"):
         run_sweep(path, tmp_path / "c", address="127.0.0.1:6379")
+
+
+def test_a_signal_stops_a_ray_sweep_in_one_line_and_resume_finishes_it(local, tmp_path):
+    path, local_out = local
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "capframe.cli", "sweep", str(path),
+                             "--out", str(out), "--executor", "ray", "--workers", "2",
+                             "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "sweep.json").is_file() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(3)  # Ray starting or started (a stop in either is clean)
+    proc.send_signal(signal.SIGTERM)
+    _stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr and "SIGTERM received" not in stderr, stderr
+    assert stderr.strip().splitlines()[-1].startswith("error: interrupted by SIGTERM"), stderr
+    res = cli(path, "--out", out, "--resume", "--no-plots")
+    assert res.returncode == 0, res.stderr
+    assert (out / "sweep.csv").read_bytes() == (local_out / "sweep.csv").read_bytes()
