@@ -127,6 +127,8 @@ def choose_engine(cfg, task, n_runs: int, log) -> str:
 def chunks(jobs: list, n_agents: int, workers: int) -> list[list]:
     """The jobs in chunks of at most :data:`CHUNK_RUNS` runs, no more chunks than needed
     to give each of ``workers`` at least ``AUTO_RUNS / 2`` runs."""
+    if not jobs:  # a resumed run with every trial done
+        return []
     per = max(1, CHUNK_RUNS // n_agents)
     fill = max(1, min(workers, len(jobs) * n_agents * 2 // AUTO_RUNS))
     size = min(per, -(-len(jobs) // fill))

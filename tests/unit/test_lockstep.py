@@ -320,3 +320,20 @@ def test_parts_are_formatted_as_the_csv_writer_would():
         tables = job_tables(results, 3, cname, names)
         assert tables["returns"] == (csv_bytes(RETURNS_HEADER, ret), len(ret))
         assert tables["estimates"] == (csv_bytes(ESTIMATES_HEADER, est), len(est))
+
+
+@pytest.mark.parametrize("engine", ["lockstep"])
+def test_resuming_a_finished_lockstep_run_runs_nothing_and_gives_the_same_files(tmp_path, engine):
+    from capframe.config import config_from_mapping
+    from capframe.experiment import run_experiment
+
+    cfg = config_from_mapping({"seed": 2, "task": {"name": "navigation"},
+                               "experiment": {"trials": 1, "episodes": 20, "engine": engine,
+                                              "early_episodes": 5, "workers": 1},
+                               "pretrain": {"episodes": 100}})
+    out = tmp_path / "run"
+    first = run_experiment(cfg, out, plots=False, log=lambda m: None)
+    returns = (out / "returns.csv").read_bytes()
+    again = run_experiment(cfg, out, resume=True, plots=False, log=lambda m: None)
+    assert (out / "returns.csv").read_bytes() == returns
+    assert again["agents"] == first["agents"]
