@@ -12,7 +12,7 @@ import numpy as np
 from capframe.sweep.table import bootstrap
 
 FAMILIES = (("early_return", "early return"), ("right.all", "all capabilities right at end"),
-            ("pairs_until_right", "pairs until right (median)"))
+            ("pairs_until_right", "pairs until right\n(median, runs right at end)"))
 
 
 def _label(value: str) -> str:
