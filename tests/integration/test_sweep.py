@@ -44,10 +44,11 @@ def sweep_file(tmp_path: Path, body: str, name: str = "s.toml") -> Path:
 
 
 GRID = """
-seeds = [0, 1]
+seeds = [0, 1, 2]
 [grid]
-"agent.threshold" = [0.3, 0.7]
+"agent.threshold" = [0.3, 0.5, 0.7]
 """
+"""The issue's case: 3 thresholds x 3 seeds on a small navigation config."""
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -133,12 +134,12 @@ def test_missing_base_is_named(tmp_path):
 
 def test_points_grid_and_seeds_make_the_runs(tmp_path):
     sweep = load_sweep(sweep_file(tmp_path, GRID + '"agent.prior" = [0.5, 0.8, 0.9]\n'))
-    assert len(sweep.points) == 2 * 3 * 2
+    assert len(sweep.points) == 3 * 3 * 3
     assert sweep.keys == ("agent.threshold", "agent.prior")
     names = [p.name for p in sweep.points]
     assert len(set(names)) == len(names) and names[:2] == ["p000-s0", "p000-s1"]
     assert sweep.points[-1].overrides == {"agent.threshold": 0.7, "agent.prior": 0.9,
-                                          "seed": 1}
+                                          "seed": 2}
     nested = load_sweep(sweep_file(tmp_path, "[grid.agent]\nthreshold = [0.3, 0.7]\n", "n.toml"))
     assert nested.keys == ("agent.threshold",) and len(nested.points) == 2
 
@@ -213,8 +214,8 @@ def test_sweep_csv_has_a_row_per_point_and_seed_from_their_summaries(finished):
     assert not result.failed and result.figure == out / "sweep.png" and result.figure.stat().st_size
     rows = read_csv(out / "sweep.csv")
     assert [(r["point"], r["seed"], r["agent.threshold"]) for r in rows] == [
-        ("p000-s0", "0", "0.3"), ("p000-s1", "1", "0.3"), ("p001-s0", "0", "0.7"),
-        ("p001-s1", "1", "0.7")]
+        (f"p00{i}-s{seed}", str(seed), value) for i, value in enumerate(("0.3", "0.5", "0.7"))
+        for seed in range(3)]
     for r in rows:
         summary = json.loads((out / "runs" / r["point"] / "summary.json").read_text())
         assert summary["threshold"] == float(r["agent.threshold"])
@@ -227,19 +228,19 @@ def test_sweep_csv_has_a_row_per_point_and_seed_from_their_summaries(finished):
 def test_one_bank_per_distinct_pretraining_config(finished):
     _path, out, _ = finished
     # the threshold is not part of pre-training: one bank per seed
-    assert len(list((out / "banks").glob("*.bank.npz"))) == 2
+    assert len(list((out / "banks").glob("*.bank.npz"))) == 3
     plan_ = json.loads((out / "sweep.json").read_text())["points"]
-    assert plan_[0]["bank"] == plan_[2]["bank"] != plan_[1]["bank"]
+    assert plan_[0]["bank"] == plan_[3]["bank"] == plan_[6]["bank"] != plan_[1]["bank"]
 
 
 def test_aggregate_is_the_mean_over_seeds_with_an_interval(finished):
     _path, out, _ = finished
     rows = read_csv(out / "sweep.csv")
     agg = read_csv(out / "sweep-aggregate.csv")
-    assert [a["point"] for a in agg] == ["p000", "p001"]
+    assert [a["point"] for a in agg] == ["p000", "p001", "p002"]
     for a in agg:
         mine = [float(r["rlc.return"]) for r in rows if r["point"].startswith(a["point"])]
-        assert a["runs"] == "2"
+        assert a["runs"] == "3"
         assert math.isclose(float(a["rlc.return.mean"]), np.mean(mine))
         assert float(a["rlc.return.low"]) <= float(a["rlc.return.mean"]) <= \
             float(a["rlc.return.high"])
@@ -347,9 +348,10 @@ def test_a_bank_that_fails_fails_its_points_alone(tmp_path, monkeypatch):
         return real(cfg, workers)
 
     monkeypatch.setattr(execute, "bank_job", bank_job)
-    result = run_sweep(sweep_file(tmp_path, GRID), tmp_path / "out", workers=1, plots=False)
+    small = 'seeds = [0, 1]\n[grid]\n"agent.threshold" = [0.3, 0.7]\n'
+    result = run_sweep(sweep_file(tmp_path, small), tmp_path / "out", workers=1, plots=False)
     rows = read_csv(tmp_path / "out" / "sweep.csv")
-    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed"]
+    assert [r["status"] for r in rows] == ["ok", "failed"] * 2
     assert "pre-training its bank failed: RuntimeError: the simulator crashed" in rows[1]["error"]
     assert len(result.failed) == 2
 
