@@ -1,4 +1,4 @@
-"""The ``errands`` task family: k capabilities, k a parameter (1 to 16).
+"""The ``errands`` task family: k capabilities, k a parameter (``n_capabilities``, 1 to 16).
 
 A robot runs ``errands`` errands in a row for a person. Each errand is of one of k kinds,
 drawn uniformly at each errand; kind j is one the person can help with if they have
@@ -33,22 +33,23 @@ from capframe.validators import at_least_one, unit_interval
 CAPABILITIES = ("walk_fast", "stairs", "lift", "reach_high", "grip", "colour", "hearing",
                 "reading", "sight", "balance", "bend", "carry", "twist", "speech", "memory",
                 "night_sight")
-"""The capability of each errand kind, in order; a task with ``k`` uses the first ``k``."""
+"""The capability of each errand kind, in order; a task with k = ``n_capabilities`` uses the
+first k."""
 
 
 def _k(instance, attribute, value):
     if not isinstance(value, int) or isinstance(value, bool) or \
             not 1 <= value <= len(CAPABILITIES):
-        raise ValueError(f"k must be an integer in 1..{len(CAPABILITIES)} (the capabilities: "
-                         f"{', '.join(CAPABILITIES)}), got {value!r}")
+        raise ValueError(f"n_capabilities must be an integer in 1..{len(CAPABILITIES)} (the "
+                         f"capabilities: {', '.join(CAPABILITIES)}), got {value!r}")
 
 
 @attrs.frozen
 class ErrandsParams:
     """Parameters of the errands task."""
 
-    k: int = attrs.field(default=4, validator=_k)
-    """Capabilities (and errand kinds), 1 to 16."""
+    n_capabilities: int = attrs.field(default=4, validator=_k)
+    """k: the capabilities (and errand kinds), 1 to 16."""
     errands: int = attrs.field(default=6, validator=at_least_one)
     """Errands per episode."""
     success_p: float = attrs.field(default=0.9, validator=unit_interval)
@@ -69,24 +70,24 @@ class ErrandsTask(Task):
     def __init__(self, capabilities=None, params: ErrandsParams | None = None):
         self.params = p = params or ErrandsParams()
         # the declarations depend on k, so they are the instance's (the class has none)
-        self.capability_names = CAPABILITIES[:p.k]
+        self.capability_names = CAPABILITIES[:p.n_capabilities]
         self.action_names = ("do_it_myself",) + tuple(f"ask_{c}" for c in
                                                       self.capability_names)
         self.action_requirements = ((),) + tuple((c,) for c in self.capability_names)
-        self.n_discrete_states = p.errands * p.k + 1
+        self.n_discrete_states = p.errands * p.n_capabilities + 1
         super().__init__(capabilities)
-        self.observation_space = gym.spaces.MultiDiscrete([p.errands + 1, p.k])
+        self.observation_space = gym.spaces.MultiDiscrete([p.errands + 1, p.n_capabilities])
         self.number, self.kind, self.t = 0, 0, 0
 
     def _state(self) -> int:
         if self.number >= self.params.errands:
-            return self.params.errands * self.params.k
-        return self.number * self.params.k + self.kind
+            return self.params.errands * self.params.n_capabilities
+        return self.number * self.params.n_capabilities + self.kind
 
     def reset_index(self, *, seed=None):
         rng = self._begin_episode(seed)
         self.number, self.t = 0, 0
-        self.kind = rng.randrange(self.params.k)
+        self.kind = rng.randrange(self.params.n_capabilities)
         return self._state()
 
     def step_index(self, action):
@@ -101,7 +102,7 @@ class ErrandsTask(Task):
         if done:
             self.number += 1
             if self.number < p.errands:
-                self.kind = rng.randrange(p.k)
+                self.kind = rng.randrange(p.n_capabilities)
         terminated = self.number >= p.errands
         if terminated:
             reward += p.done_reward
@@ -114,16 +115,16 @@ class ErrandsTask(Task):
     def discretize(self, observation):
         number, kind = int(observation[0]), int(observation[1])
         if number >= self.params.errands:
-            return self.params.errands * self.params.k
-        return number * self.params.k + kind
+            return self.params.errands * self.params.n_capabilities
+        return number * self.params.n_capabilities + kind
 
     def state_features(self):
         """Errand number (scaled) and a one-hot code of the kind."""
         p = self.params
-        feats = np.zeros((self.n_discrete_states, p.k + 1), dtype=np.float32)
+        feats = np.zeros((self.n_discrete_states, p.n_capabilities + 1), dtype=np.float32)
         for s in range(self.n_discrete_states - 1):
-            feats[s, 0] = (s // p.k) / p.errands
-            feats[s, 1 + s % p.k] = 1.0
+            feats[s, 0] = (s // p.n_capabilities) / p.errands
+            feats[s, 1 + s % p.n_capabilities] = 1.0
         feats[-1, 0] = 1.0
         return feats
 
@@ -137,14 +138,14 @@ class ErrandsTask(Task):
         probs = np.zeros((n, len(self.action_names), n))
         rewards = np.zeros((n, len(self.action_names)))
         for s in range(n - 1):
-            number, kind = divmod(s, p.k)
-            nxt = [(number + 1) * p.k + j for j in range(p.k)] if number + 1 < p.errands \
+            number, kind = divmod(s, p.n_capabilities)
+            nxt = [(number + 1) * p.n_capabilities + j for j in range(p.n_capabilities)] if number + 1 < p.errands \
                 else []
             for a in range(len(self.action_names)):
                 ok = 1.0 if a == 0 else (p.success_p if a - 1 == kind and
                                          self.combination >> kind & 1 else 0.0)
                 for t in nxt:
-                    probs[s, a, t] += ok / p.k
+                    probs[s, a, t] += ok / p.n_capabilities
                 probs[s, a, s] += 1.0 - ok
                 rewards[s, a] = (p.self_reward if a == 0 else p.help_reward) + \
                     (ok * p.done_reward if not nxt else 0.0)

@@ -20,7 +20,7 @@ from capframe_plugins.tasks.errands import CAPABILITIES, SPEC, ErrandsParams, Er
 
 
 def _with_k(k, params, capabilities=None):
-    return ErrandsTask(capabilities, attrs.evolve(params, k=k))
+    return ErrandsTask(capabilities, attrs.evolve(params, n_capabilities=k))
 
 
 @pytest.mark.parametrize("k", [1, 3, 5])
@@ -32,7 +32,7 @@ def test_the_task_kit_passes_at_several_k(k):
 
 @pytest.mark.parametrize("k", [1, 4, 16])
 def test_declarations_follow_k(k):
-    task = ErrandsTask(params=ErrandsParams(k=k))
+    task = ErrandsTask(params=ErrandsParams(n_capabilities=k))
     assert task.capability_names == CAPABILITIES[:k]
     assert task.action_space.n == k + 1 and task.action_requirements[0] == ()
     assert all(task.action_requirements[1 + j] == (c,) for j, c in enumerate(CAPABILITIES[:k]))
@@ -41,7 +41,7 @@ def test_declarations_follow_k(k):
 
 
 def test_the_model_is_what_the_simulation_does():
-    params = ErrandsParams(k=3, errands=2, success_p=0.7)
+    params = ErrandsParams(n_capabilities=3, errands=2, success_p=0.7)
     task = ErrandsTask("walk_fast+lift", params)
     model = task.transition_model()
     n, a_n = task.n_discrete_states, task.action_space.n
@@ -65,28 +65,30 @@ def test_the_model_is_what_the_simulation_does():
 
 
 def test_the_optimal_policy_asks_exactly_for_what_the_person_can_do():
-    params = ErrandsParams(k=3)
+    params = ErrandsParams(n_capabilities=3)
     for combo in range(8):
         task = ErrandsTask(combo, params)
         q = value_iteration(task.transition_model(), 0.95)
         for s in range(task.n_discrete_states - 1):
-            kind = s % params.k
+            kind = s % params.n_capabilities
             best = int(np.argmax(q[s]))
             assert best == (1 + kind if combo >> kind & 1 else 0), (combo, s, q[s])
 
 
 @pytest.mark.parametrize("k, expected", [
-    (0, "task.k: k must be an integer in 1..16 (the capabilities: walk_fast, stairs"),
-    (17, "k must be an integer in 1..16"), (True, "task.k: expected int, got bool"),
-    (2.5, "task.k: expected int, got float")])
+    (0, "task.n_capabilities: n_capabilities must be an integer in 1..16 (the capabilities: "
+        "walk_fast, stairs"),
+    (17, "n_capabilities must be an integer in 1..16"),
+    (True, "task.n_capabilities: expected int, got bool"),
+    (2.5, "task.n_capabilities: expected int, got float")])
 def test_a_bad_k_is_refused_naming_what_is_valid(k, expected):
     with pytest.raises(ConfigError) as err:
-        config_from_mapping({"task": {"name": "errands", "k": k}})
+        config_from_mapping({"task": {"name": "errands", "n_capabilities": k}})
     assert expected in str(err.value)
 
 
 def test_gymnasium_makes_it_with_k():
-    env = gym.make("capframe/Errands-v0", k=2, capabilities="stairs")
+    env = gym.make("capframe/Errands-v0", n_capabilities=2, capabilities="stairs")
     obs, info = env.reset(seed=0)
     assert env.unwrapped.capability_names == ("walk_fast", "stairs")
     assert env.observation_space.contains(obs)
@@ -96,7 +98,7 @@ def test_a_small_experiment_ends_right_for_every_person(tmp_path):
     from capframe.experiment import run_experiment
 
     cfg = config_from_mapping({
-        "seed": 0, "task": {"name": "errands", "k": 2},
+        "seed": 0, "task": {"name": "errands", "n_capabilities": 2},
         "experiment": {"trials": 2, "episodes": 60, "early_episodes": 20,
                        "agents": ["rl", "rlc"], "workers": 1},
         "pretrain": {"episodes": 600}})

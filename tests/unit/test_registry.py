@@ -190,7 +190,7 @@ def test_every_builtin_gym_id_makes_its_task():
     reg = build_registry()
     builtin = {s.gym_id: s for s in reg.all("task") if s.provider.startswith("capframe ")}
     assert set(builtin) == {"capframe/Navigation-v0", "capframe/Manipulation-v0",
-                            "capframe/ScavengerHunt-v0"}
+                            "capframe/ScavengerHunt-v0", "capframe/Errands-v0"}
     for gym_id, spec in builtin.items():
         env = gym.make(gym_id)
         assert type(env.unwrapped) is type(spec.factory(spec.params()))
