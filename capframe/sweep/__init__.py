@@ -53,10 +53,12 @@ def run_sweep(path: str | Path, out: str | Path, *, executor: str = "local",
     if resume and not out.is_dir():
         raise ConfigError(f"--out {out}: no such folder, so no sweep to resume there; drop "
                           "--resume to start one")
-    if executor == "ray" and address is not None:
-        from capframe.sweep.ray_executor import check_address
+    if executor == "ray":  # before anything is written
+        from capframe.sweep.ray_executor import _ray, check_address
 
-        check_address(address)  # before anything is written
+        _ray()  # installed?
+        if address is not None:
+            check_address(address)
     with stop_on_signals():
         sweep: Sweep = load_sweep(path)
         plans = plan(sweep, registry, progress, allow_large)
@@ -69,7 +71,8 @@ def run_sweep(path: str | Path, out: str | Path, *, executor: str = "local",
         progress.log(f"sweep: {len(plans)} runs ({len(plans) - bad - done} to run"
                      + (f", {done} finished before" if done else "")
                      + (f", {bad} failed their config" if bad else "")
-                     + f") on {executor} with {workers} worker(s) -> {out}")
+                     + (f") on the Ray cluster at {address}" if address else
+                        f") on {executor} with {workers} worker(s)") + f" -> {out}")
         if executor == "ray":
             from capframe.sweep.ray_executor import run_ray
 

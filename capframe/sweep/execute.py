@@ -141,14 +141,18 @@ def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
 
 def _local_bank(args):
     """Pre-train and save one bank: ``(key, None)``, or ``(key, message)`` if it failed."""
-    key, cfg, out, workers = args
-    try:
-        save_bank(Path(out), key, bank_job(cfg, workers))
-    except Exception as exc:  # noqa: BLE001  (its points fail, the others go on)
-        from capframe.sweep.chunks import failure_message
+    from capframe.sweep.chunks import failure_message
 
-        return key, failure_message(exc)
-    return key, None
+    key, cfg, out, workers = args
+    for attempt in range(MAX_ATTEMPTS):  # its own pool's worker may die: run it again
+        try:
+            save_bank(Path(out), key, bank_job(cfg, workers))
+            return key, None
+        except BrokenProcessPool:
+            continue
+        except Exception as exc:  # noqa: BLE001  (its points fail, the others go on)
+            return key, failure_message(exc)
+    return key, f"its worker process died {MAX_ATTEMPTS} times (killed by the system?)"
 
 
 def _completed(fn, jobs: list, workers: int, log=lambda m: None):

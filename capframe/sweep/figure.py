@@ -38,7 +38,7 @@ def _series(header, body, key: str, metric: str):
 
 def plot_sweep(out: Path, header, body, keys) -> Path | None:
     """Draw ``DIR/sweep.png``; None when nothing finished or nothing was swept."""
-    from capframe.plotting import COLORS, _plt
+    from capframe.plotting import _plt
 
     metrics = header[header.index("error") + 1:]
     agents = list(dict.fromkeys(m.split(".", 1)[0] for m in metrics))
@@ -48,6 +48,15 @@ def plot_sweep(out: Path, header, body, keys) -> Path | None:
     plt = _plt()
     fig, axes = plt.subplots(len(families), len(keys), squeeze=False,
                              figsize=(4.2 * len(keys), 3.2 * len(families)))
+    try:
+        return _draw(fig, axes, header, body, keys, families, agents, metrics, Path(out))
+    finally:
+        plt.close(fig)
+
+
+def _draw(fig, axes, header, body, keys, families, agents, metrics, out: Path) -> Path:
+    from capframe.plotting import COLORS
+
     for col, key in enumerate(keys):
         for row, (family, title) in enumerate(families):
             ax = axes[row][col]
@@ -71,7 +80,6 @@ def plot_sweep(out: Path, header, body, keys) -> Path | None:
     fig.suptitle("mean over seeds and other keys\n95 % stratified bootstrap interval",
                  fontsize=9)
     fig.tight_layout()
-    path = Path(out) / "sweep.png"
+    path = out / "sweep.png"
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return path

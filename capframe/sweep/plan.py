@@ -66,11 +66,11 @@ def _point_config(sweep: Sweep, point: Point, registry, allow_large: bool):
 
 def plan(sweep: Sweep, registry=None, progress=None, allow_large: bool = False
          ) -> list[PointPlan]:
-    """Load every point's config. A key no config has, or a problem every point hits, is
-    the sweep file's (ConfigError: nothing starts); a problem only some points hit fails
-    those points alone (they are recorded as failed in sweep.csv)."""
+    """Load every point's config. A key no point's config takes, or a problem every
+    point hits, is the sweep file's (ConfigError: nothing starts); a problem only some
+    points hit fails those points alone (they are recorded as failed in sweep.csv)."""
     keys = tuple(dict.fromkeys(k for p in sweep.points for k in p.overrides))
-    plans, sweep_problems, failed = [], [], 0
+    plans, unknown, accepted, failed = [], {}, set(), 0
     if progress is not None:
         progress.phase("checking the points' configs", len(sweep.points))
     for point in sweep.points:
@@ -82,15 +82,19 @@ def plan(sweep: Sweep, registry=None, progress=None, allow_large: bool = False
             for problem in problems:
                 key = _unknown_key(problem, keys)
                 if key is not None:
-                    sweep_problems.append(f"{key}: no such key in {sweep.base.name} "
-                                          f"({problem})")
+                    unknown.setdefault(key, f"{key}: no such key in {sweep.base.name} "
+                                            f"({problem})")
             where = f"{exc.source}: " if exc.source else ""
             plans.append(PointPlan(point, None, f"config: {where}{'; '.join(problems)}"))
         else:
+            accepted.update(point.overrides)
             plans.append(PointPlan(point, cfg, "",
                                    "" if cfg.pretrain.bank else bank_key(cfg)))
         if progress is not None:
             progress.advance()
+    # a key that no point takes is the sweep file's; one that some points take (a learner's
+    # parameter swept with learner.name) fails only the others
+    sweep_problems = [msg for key, msg in unknown.items() if key not in accepted]
     if failed == len(plans) and not sweep_problems:
         sweep_problems = [f"every point fails; {describe(plans[0].point)}: {plans[0].error}"]
     if sweep_problems:

@@ -135,10 +135,11 @@ def run_ray(out: Path, plans: list[PointPlan], workers: int, progress, address=N
     down, what finished kept."""
     from capframe.workers import Interrupted
 
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # not Ray's
     ray = connect(address, workers)
     got: list[int] = []
-    old = {s: signal.signal(s, lambda signum, frame: got.append(signum))
-           for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, lambda signum, frame: got.append(signum))
     try:
         return _run(ray, out, plans, progress, got, allow_large)
     finally:
@@ -157,24 +158,45 @@ def _run(ray, out: Path, plans: list[PointPlan], progress, stop: list, allow_lar
     bank_task = ray.remote(**opts)(_bank_task)
     chunk_task = ray.remote(**opts)(_chunk_task)
     cpus = int(ray.cluster_resources().get("CPU", 1))
-    refs, pending = {}, {}
-    for key, cfg in banks(plans).items():
-        if bank_usable(out, key, cfg, progress.log):
-            refs[key] = ray.put(_bank_files(bank_path(out, key)))
+    refs, pending, failed = {}, {}, {}
+    need = {k: c for k, c in banks(plans).items() if not bank_usable(out, k, c, progress.log)}
+    if need:
+        progress.phase("pre-training", len(need))
+    for key in need:
+        pending[bank_task.remote(need[key])] = ("bank", key)
+    for kind, key, value in _completed(ray, pending, stop):  # every bank, before any chunk
+        if isinstance(value, BaseException):
+            failed[key] = f"Ray: {type(value).__name__}: {str(value).splitlines()[0]}"
         else:
-            refs[key] = bank_task.remote(cfg)
-            pending[refs[key]] = ("bank", key)
-    driver = Driver(out, plans, cpus, allow_large=allow_large)
+            save_bank(out, key, value)
+        progress.advance()
+    for key in banks(plans):
+        if key not in failed and not stop:
+            refs[key] = ray.put(_bank_files(bank_path(out, key)))
+    driver = Driver(out, plans, cpus, failed, allow_large)
     progress.phase("trials", len(driver.chunks))
     for p in driver.ready:
         progress.log(driver.assemble(p))
-    own = {}
+    own = {}  # a point's own pretrain.bank: read here once per file and shipped
     for p, trials in driver.chunks:
         if p.bank_key:
             bank = refs[p.bank_key]
-        else:  # the point's own pretrain.bank, read here once and shipped
-            bank = own.setdefault(p.point.name, ray.put(_bank_files(Path(p.cfg.pretrain.bank))))
+        else:
+            path = Path(p.cfg.pretrain.bank).resolve()
+            if path not in own:
+                own[path] = ray.put(_bank_files(path))
+            bank = own[path]
         pending[chunk_task.remote(p.cfg, bank, trials, allow_large)] = ("chunk", p)
+    for kind, what, value in _completed(ray, pending, stop):
+        if isinstance(value, BaseException):
+            value = ("failed", f"Ray: {type(value).__name__}: {str(value).splitlines()[0]}")
+        progress.advance(note=driver.finish(what, *value))
+    return driver.results
+
+
+def _completed(ray, pending: dict, stop: list):
+    """``(kind, what, value)`` of each pending task as it finishes (``value``: the
+    exception of a task that failed); returns early once ``stop`` holds a signal."""
     while pending and not stop:
         ready, _ = ray.wait(list(pending), num_returns=1, timeout=WAIT_S)
         if not ready:
@@ -183,13 +205,5 @@ def _run(ray, out: Path, plans: list[PointPlan], progress, stop: list, allow_lar
         try:
             value = ray.get(ready[0])
         except ray.exceptions.RayError as exc:
-            if kind == "bank":
-                continue  # its chunks fail with it, each saying why
-            value = ("failed", f"Ray: {type(exc).__name__}: {str(exc).splitlines()[0]}")
-        if kind == "bank":
-            save_bank(out, what, value)
-            continue
-        if what.bank_key and not bank_path(out, what.bank_key).is_file():
-            save_bank(out, what.bank_key, ray.get(refs[what.bank_key]))  # to assemble
-        progress.advance(note=driver.finish(what, *value))
-    return driver.results
+            value = exc
+        yield kind, what, value

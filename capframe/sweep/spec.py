@@ -134,6 +134,12 @@ def _grid(data: dict, problems: list[str]) -> tuple[tuple[str, ...], list[dict[s
                                 "point (more runs of a point: seeds = [...])")
         if problems:
             return tuple(grid), []
+        n = math.prod(len(v) for v in grid.values())
+        if n > MAX_POINTS:  # refused before the product is built
+            problems.append(f"grid: {' x '.join(str(len(v)) for v in grid.values())} = "
+                            f"{n:,} points; at most {MAX_POINTS:,} runs (a smaller grid, or "
+                            "several sweeps)")
+            return tuple(grid), []
         keys = tuple(grid)
         return keys, [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
     points = data["points"]

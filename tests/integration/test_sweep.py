@@ -192,6 +192,22 @@ def test_a_damaged_bank_is_pre_trained_again(finished, tmp_path):
     assert (copy / "sweep.csv").read_bytes() == (out / "sweep.csv").read_bytes()
 
 
+def test_a_huge_grid_is_refused_before_it_is_built(tmp_path):
+    values = ", ".join(str(i) for i in range(200))
+    body = "[grid]\n" + "".join(f'"k{j}" = [{values}]\n' for j in range(4))
+    with pytest.raises(ConfigError, match="200 x 200 x 200 x 200 = 1,600,000,000 points"):
+        load_sweep(sweep_file(tmp_path, body))
+
+
+def test_a_key_some_points_take_fails_only_the_others(tmp_path):
+    path = sweep_file(tmp_path, '[[points]]\n"agent.prior" = 0.5\n'
+                                '[[points]]\n"task.name" = "errands"\n"task.n_capabilities" = 2\n'
+                                '[[points]]\n"task.n_capabilities" = 2\n')
+    plans = plan(load_sweep(path))
+    assert [p.cfg is not None for p in plans] == [True, True, False]
+    assert "n_capabilities: unknown key" in plans[2].error
+
+
 def test_a_problem_every_point_hits_is_the_sweep_files(tmp_path):
     with pytest.raises(ConfigError, match="every point fails"):
         plan(load_sweep(sweep_file(tmp_path, '[grid]\n"agent.threshold" = [2, 3]\n')))
@@ -253,8 +269,16 @@ def test_a_point_run_is_the_same_as_capframe_run(finished, tmp_path):
                           "--set", "agent.threshold=0.7", "--set", "seed=1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert (tmp_path / "one" / "returns.csv").read_bytes() == \
-        (out / "runs" / "p001-s1" / "returns.csv").read_bytes()
+    for name in ("returns.csv", "estimates.csv"):  # p002: threshold 0.7; seed 1
+        assert (tmp_path / "one" / name).read_bytes() == \
+            (out / "runs" / "p002-s1" / name).read_bytes(), name
+    # the same resolved config (the returns of this small config do not depend on the
+    # threshold, so the files alone could not tell the points apart)
+    def resolved(run):
+        return json.loads((run / "manifest.json").read_text())["resolved"]
+
+    assert resolved(tmp_path / "one") == resolved(out / "runs" / "p002-s1")
+    assert resolved(tmp_path / "one") != resolved(out / "runs" / "p000-s1")
 
 
 def test_resume_finishes_and_gives_the_same_table(finished, tmp_path):

@@ -52,7 +52,7 @@ def head(tmp_path_factory):
                            capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
     assert start.returncode == 0, start.stderr + start.stdout
     try:
-        yield f"127.0.0.1:{port}"
+        yield f"127.0.0.1:{port}", str(temp)
     finally:
         subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120, env=env)
 
@@ -76,19 +76,29 @@ def test_ray_gives_the_local_executors_sweep_csv(local, tmp_path):
             assert mine == theirs, (run, name)
 
 
-def _kill_one_point_task(stop: threading.Event, killed: list) -> None:
-    """SIGKILL the first Ray worker seen running a chunk of trials (its title: ray::_chunk_task)."""
-    while not stop.is_set() and not killed:
-        for pid in os.listdir("/proc"):
-            if not pid.isdigit():
-                continue
+def _processes():
+    """``(pid, ppid, cmdline)`` of every process."""
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
             try:
                 cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
-            except OSError:
+                ppid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
                 continue
-            if cmd.startswith(b"ray::_chunk_task"):
-                os.kill(int(pid), signal.SIGKILL)
-                killed.append(int(pid))
+            yield int(pid), ppid, cmd
+
+
+def _kill_one_point_task(stop: threading.Event, killed: list, temp: str) -> None:
+    """SIGKILL the first worker of the head under ``temp`` (its raylet's child) seen
+    running a chunk of trials (its title: ray::_chunk_task); never another Ray's."""
+    while not stop.is_set() and not killed:
+        procs = list(_processes())
+        raylets = {pid for pid, _, cmd in procs if b"raylet" in cmd.split(b"\0")[0]
+                   and temp.encode() in cmd}
+        for pid, ppid, cmd in procs:
+            if ppid in raylets and cmd.startswith(b"ray::_chunk_task"):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
                 return
         time.sleep(0.05)
 
@@ -96,10 +106,12 @@ def _kill_one_point_task(stop: threading.Event, killed: list) -> None:
 def test_a_head_reached_through_address_survives_a_killed_worker(local, head, tmp_path):
     path, local_out = local
     stop, killed = threading.Event(), []
-    killer = threading.Thread(target=_kill_one_point_task, args=(stop, killed), daemon=True)
+    address, temp = head
+    killer = threading.Thread(target=_kill_one_point_task, args=(stop, killed, temp),
+                              daemon=True)
     killer.start()
     try:
-        res = cli(path, "--out", tmp_path / "out", "--executor", "ray", "--address", head,
+        res = cli(path, "--out", tmp_path / "out", "--executor", "ray", "--address", address,
                   "--no-plots")
     finally:
         stop.set()
