@@ -54,9 +54,9 @@ def run_sweep(path: str | Path, out: str | Path, *, executor: str = "local",
         raise ConfigError(f"--out {out}: no such folder, so no sweep to resume there; drop "
                           "--resume to start one")
     if executor == "ray":  # before anything is written
-        from capframe.sweep.ray_executor import _ray, check_address
+        from capframe.sweep.ray_executor import check_address, require_ray
 
-        _ray()  # installed?
+        require_ray()
         if address is not None:
             check_address(address)
     with stop_on_signals():

@@ -12,7 +12,6 @@ import tempfile
 from pathlib import Path
 
 from capframe.checkpoint import atomic_write_bytes
-from capframe.errors import CapframeError
 from capframe.sweep.plan import PointPlan, bank_path
 from capframe.sweep.spec import describe
 
@@ -21,16 +20,12 @@ TASKS_PER_CPU = 4
 so that a slow chunk does not leave the other CPUs idle at the end."""
 
 
-def failure_message(exc: Exception) -> str:
-    return str(exc) if isinstance(exc, CapframeError) else f"{type(exc).__name__}: {exc}"
-
-
 def chunk_job(cfg, bank_file: str | None, trials: tuple[int, ...], allow_large: bool = False
               ) -> tuple[str, object]:
     """Run ``trials`` of a point: ``("ok", {"parts/NAME": bytes})`` or ``("failed",
     message)``."""
     from capframe.experiment import run_experiment
-    from capframe.sweep.execute import read_files
+    from capframe.sweep.execute import failure_message, read_files
 
     with tempfile.TemporaryDirectory(prefix="capframe-chunk-") as d:
         try:

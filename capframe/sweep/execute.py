@@ -95,11 +95,14 @@ def point_job(cfg, bank_file: str | None, out: str, resume: bool, allow_large: b
     try:
         summary = run_experiment(cfg, out, workers=1, resume=resume, bank_path=bank_file,
                                  plots=False, allow_large=allow_large, log=lambda m: None)
-    except CapframeError as exc:
-        return "failed", str(exc)
     except Exception as exc:  # noqa: BLE001  (a plugin's failure fails its point alone)
-        return "failed", f"{type(exc).__name__}: {exc}"
+        return "failed", failure_message(exc)
     return "ok", summary
+
+
+def failure_message(exc: Exception) -> str:
+    """What a failed job says in sweep.csv: capframe's own message, or the exception."""
+    return str(exc) if isinstance(exc, CapframeError) else f"{type(exc).__name__}: {exc}"
 
 
 def done_summary(run: Path) -> dict | None:
@@ -141,8 +144,6 @@ def save_bank(out: Path, key: str, files: dict[str, bytes]) -> None:
 
 def _local_bank(args):
     """Pre-train and save one bank: ``(key, None)``, or ``(key, message)`` if it failed."""
-    from capframe.sweep.chunks import failure_message
-
     key, cfg, out, workers = args
     for attempt in range(MAX_ATTEMPTS):  # its own pool's worker may die: run it again
         try:

@@ -24,7 +24,8 @@ CONNECT_TIMEOUT_S = 5.0
 """How long ``--address HOST:PORT`` may take to answer before the sweep gives up."""
 
 
-def _ray():
+def require_ray():
+    """The ``ray`` module, or a ConfigError saying how to install it."""
     try:
         import ray
     except ImportError:
@@ -70,7 +71,7 @@ def check_address(address: str) -> None:
 def connect(address: str | None, workers: int):
     """``ray.init``: a local Ray with ``workers`` CPUs (no address), the running cluster
     (``auto``), or the head at ``HOST:PORT`` (checked first, so nothing hangs)."""
-    ray = _ray()
+    ray = require_ray()
     opts = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     if address is None:
         _init(ray, num_cpus=workers, **opts)

@@ -44,7 +44,7 @@ def metrics(summary: dict) -> dict[str, float | None]:
 def _cell(value) -> object:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ""
-    if isinstance(value, (dict, list, bool)) or value is None:
+    if isinstance(value, (dict, list, bool)):
         return json.dumps(value)
     return value
 

@@ -44,7 +44,11 @@ def compiled(task):
                        p.reward_drive_fast_far, p.reward_drive_slow_far, *p.reward_found,
                        *p.reward_absent, *(c for cdf in task._cdf for c in cdf)],
                       dtype=np.float64)
-    assert len(floats) == _CDF + len(sh.TARGETS) * sh.N_ROOMS
+    if len(floats) != _CDF + len(sh.TARGETS) * sh.N_ROOMS:  # the kernel reads by position
+        raise RuntimeError(f"scavenger_hunt_kernel: {len(floats)} float parameters, the kernel "
+                           f"expects {_CDF} then {len(sh.TARGETS)} x {sh.N_ROOMS} layout "
+                           "probabilities; update _CDF and the kernel with the task's "
+                           "parameters")
 
     def initial_state(combination):
         st = np.zeros(13, dtype=np.int64)

@@ -122,12 +122,33 @@ def test_a_head_reached_through_address_survives_a_killed_worker(local, head, tm
 
 
 def test_an_address_with_nothing_there_fails_fast(tmp_path, local):
+    """Refused before anything is written or started (a hang fails on the subprocess's
+    timeout, a guard, not a measurement): nothing listening, and a port that answers but
+    is not a Ray head (an HTTP server: ray.init used to wait on it for minutes)."""
     path, _ = local
-    port = _free_port()
-    t0 = time.monotonic()
-    with pytest.raises(ConfigError, match="no Ray head answers there"):
-        run_sweep(path, tmp_path / "a", executor="ray", address=f"127.0.0.1:{port}")
-    assert time.monotonic() - t0 < 30  # "within a few seconds", generous on a loaded machine
+    res = cli(path, "--out", tmp_path / "a", "--executor", "ray", "--address",
+              f"127.0.0.1:{_free_port()}", timeout=120)
+    assert res.returncode == 2 and "no Ray head answers there" in res.stderr, res.stderr
+    assert not (tmp_path / "a").exists()
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+
+    def answer():
+        conn, _ = server.accept()
+        with conn:
+            conn.recv(64)
+            conn.sendall(b"HTTP/1.0 400 Bad Request\r\n\r\n")
+
+    threading.Thread(target=answer, daemon=True).start()
+    try:
+        res = cli(path, "--out", tmp_path / "b", "--executor", "ray", "--address",
+                  f"127.0.0.1:{server.getsockname()[1]}", timeout=120)
+    finally:
+        server.close()
+    assert res.returncode == 2 and "something answers there, but not a Ray head" in \
+        res.stderr, res.stderr
+    assert not (tmp_path / "b").exists()
     with pytest.raises(ConfigError, match="expected auto or HOST:PORT"):
         run_sweep(path, tmp_path / "b", executor="ray", address="nowhere")
     with pytest.raises(ConfigError, match="needs --executor ray"):
