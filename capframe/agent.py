@@ -26,10 +26,11 @@ from typing import Protocol
 import attrs
 from attrs.validators import optional
 
-from capframe.bank import PolicyBank
+from capframe.bank import COMBINATION_SETS, PolicyBank
 from capframe.interfaces import Learner, Task
 from capframe.session import Session
-from capframe.validators import at_least_one, non_negative, open_unit_interval, unit_interval
+from capframe.validators import (at_least_one, non_negative, one_of, open_unit_interval,
+                                 unit_interval)
 
 AGENTS = ("rl", "rlc", "rlc-kexp")
 INITS = ("random", "all-capable")
@@ -467,6 +468,11 @@ class PretrainParams:
     """Exploration at the last, reached linearly."""
     bank: str = ""
     """Path of a saved bank to load instead of pre-training (``capframe pretrain`` writes it)."""
+    combinations: str = attrs.field(default="auto", validator=one_of(COMBINATION_SETS))
+    """Which persons get a policy: ``all`` (every combination, the paper), ``designed`` (the
+    persons that cover each action's requirement patterns, ``k + 2`` when every action needs
+    one capability; another combination is advised by the nearest one's policy) or ``auto``
+    (``all`` up to 64 combinations, else ``designed``)."""
 
 
 def pretrain_policy(task: Task, learner: Learner, params: PretrainParams, episodes: int,

@@ -18,15 +18,60 @@ from capframe.outcomes import FORMAT as OUTCOME_FORMAT
 from capframe.outcomes import OutcomeCounts
 
 
+COMBINATION_SETS = ("auto", "all", "designed")
+"""``[pretrain] combinations``: which persons get a policy of their own."""
+
+AUTO_ALL_LIMIT = 64
+"""``combinations = "auto"``: every combination up to this many (k <= 6), else designed."""
+
+
+def designed_combinations(requirements: np.ndarray) -> list[int]:
+    """Persons that cover every action's requirement patterns, not every combination: for
+    each distinct requirement set ``R`` and each pattern of ``R``, the person with that
+    pattern on ``R`` and every other capability present; plus the person with none.
+    ``sum_R 2**|R| + 1`` at most (``k + 2`` when every action needs one capability)."""
+    req = np.asarray(requirements, dtype=bool)
+    k = req.shape[1]
+    full = (1 << k) - 1
+    out = {full, 0}
+    for row in {tuple(np.flatnonzero(r).tolist()) for r in req}:
+        for pattern in range(1 << len(row)):
+            c = full
+            for b, j in enumerate(row):
+                if not pattern >> b & 1:
+                    c &= ~(1 << j)
+            out.add(c)
+    return sorted(out)
+
+
+def bank_combinations(choice: str, space: CapabilitySpace, requirements) -> list[int] | None:
+    """The combinations pre-training gives a policy (``None``: all ``2**k``)."""
+    if choice == "all" or (choice == "auto" and space.n_combinations <= AUTO_ALL_LIMIT):
+        return None
+    return designed_combinations(requirements)
+
+
 class PolicyBank:
-    """``policies[i]`` was trained with a simulated person who has exactly combination ``i``;
-    ``random_policy`` with a fresh random combination each episode."""
+    """``policies[i]`` was trained with a simulated person who has exactly combination ``i``
+    (or, for a designed bank, ``combinations[i]``); ``random_policy`` with a fresh random
+    combination each episode.
+
+    A designed bank (``combinations`` given: a set that covers each action's requirement
+    patterns, :func:`designed_combinations`) answers for a combination it holds no policy of
+    with the policy of the nearest one it holds: fewest capabilities that differ, ties to
+    the one with fewer capabilities (the advice assumes no more than it must)."""
 
     def __init__(self, space: CapabilitySpace, action_names: Sequence[str],
                  policies: Sequence[Learner], random_policy: Learner,
-                 meta: dict[str, Any] | None = None, outcomes: OutcomeCounts | None = None):
-        if len(policies) != space.n_combinations:
-            raise ValueError(f"{len(policies)} policies for {space.n_combinations} combinations")
+                 meta: dict[str, Any] | None = None, outcomes: OutcomeCounts | None = None,
+                 combinations: Sequence[int] | None = None):
+        self.combinations = None if combinations is None else [int(c) for c in combinations]
+        """The combinations with a policy of their own (``None``: all, by index)."""
+        want = space.n_combinations if combinations is None else len(self.combinations)
+        if len(policies) != want:
+            raise ValueError(f"{len(policies)} policies for {want} combinations")
+        self._slot = None if combinations is None else \
+            {c: i for i, c in enumerate(self.combinations)}
         self.space = space
         self.action_names = tuple(action_names)
         self.policies = list(policies)
@@ -44,10 +89,29 @@ class PolicyBank:
     def n_actions(self) -> int:
         return len(self.action_names)
 
+    def policy_of(self, combination: int) -> Learner:
+        """The policy for ``combination``: its own, or (designed bank) the nearest's."""
+        if self._slot is None:
+            return self.policies[combination]
+        i = self._slot.get(combination)
+        if i is None:
+            i = min(range(len(self.combinations)), key=lambda n: (
+                (self.combinations[n] ^ combination).bit_count(),
+                self.combinations[n].bit_count()))
+            self._slot[combination] = i
+        return self.policies[i]
+
+    def _complete(self, what: str) -> None:
+        if self.combinations is not None:
+            raise ValueError(f"{what} needs a policy per combination; this bank is designed "
+                             f"({len(self.combinations)} policies for 2**{self.space.k} "
+                             "combinations)")
+
     @property
     def tabular(self) -> np.ndarray | None:
         """``(2**k, n_states, n_actions)`` stacked Q-tables when every policy is tabular
         (has ``.table``), else ``None``. Lets evidence sources precompute per state."""
+        self._complete("the stacked Q-tables")
         if self._stacked is None and all(hasattr(p, "table") for p in self.policies):
             self._stacked = np.stack([p.table for p in self.policies])
             self._stacked.flags.writeable = False
@@ -63,6 +127,7 @@ class PolicyBank:
 
     def values(self, observations: Sequence) -> np.ndarray:
         """``(2**k, len(observations), n_actions)`` pre-trained action values."""
+        self._complete("every combination's action values")
         table = self.tabular
         if table is not None:
             return table[:, np.asarray(observations, dtype=np.intp)]
@@ -70,7 +135,7 @@ class PolicyBank:
 
     def greedy_action(self, combination: int, observation, enabled=None) -> int:
         """``argmax_a q*(s, a | c)`` among enabled actions (paper Alg. 2, line 6)."""
-        return self.policies[combination].greedy_action(observation, enabled)
+        return self.policy_of(combination).greedy_action(observation, enabled)
 
     def initial_policy(self, init: str) -> Learner:
         """A fresh copy of the policy that initialises online learning: ``"random"`` (paper
@@ -78,13 +143,13 @@ class PolicyBank:
         if init == "random":
             return self.random_policy.copy()
         if init == "all-capable":
-            return self.policies[self.space.n_combinations - 1].copy()
-        return self.policies[self.space.combination_index(init)].copy()
+            return self.policy_of(self.space.n_combinations - 1).copy()
+        return self.policy_of(self.space.combination_index(init)).copy()
 
     # -- files --------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         arrays = {}
-        for i, p in enumerate(self.policies):
+        for i, p in zip(self.combinations or range(len(self.policies)), self.policies):
             for k, v in p.state_dict().items():
                 arrays[f"combination{i}.{k}"] = v
         for k, v in self.random_policy.state_dict().items():
@@ -92,24 +157,31 @@ class PolicyBank:
         meta = dict(self.meta)
         meta.update(capabilities=list(self.space.names), actions=list(self.action_names),
                     learner=type(self.random_policy).__name__)
+        if self.combinations is not None:
+            meta["policy_combinations"] = list(self.combinations)
         add_outcomes(arrays, meta, self.outcomes)
         return save_arrays(path, arrays, meta)
 
     @classmethod
     def load(cls, path: str | Path, space: CapabilitySpace, action_names: Sequence[str],
-             make_learner: Callable[[], Learner], expected_meta: dict[str, Any] | None = None
-             ) -> "PolicyBank":
+             make_learner: Callable[[], Learner], expected_meta: dict[str, Any] | None = None,
+             combinations: Sequence[int] | None = None) -> "PolicyBank":
         """Load a bank, refusing one made for another task, capability set or learner, or
         whose arrays are not what the learner reads (its ``state_schema()``, when it
-        declares one, for every policy; the outcome counts' schema)."""
+        declares one, for every policy; the outcome counts' schema). ``combinations``: a
+        designed bank's (the file must hold exactly those)."""
         learner = make_learner()
         expected = {"capabilities": list(space.names), "actions": list(action_names),
                     "learner": type(learner).__name__}
+        if combinations is not None:
+            expected["policy_combinations"] = [int(c) for c in combinations]
         expected.update(expected_meta or {})
+        slots = list(range(space.n_combinations)) if combinations is None else \
+            expected["policy_combinations"]
         schema = outcome_schema()
         own = learner_schema(learner)
         if own:
-            for i in range(space.n_combinations):
+            for i in slots:
                 schema.update(prefixed(own, f"combination{i}."))
             schema.update(prefixed(own, "random."))
         arrays, meta = load_arrays(path, expected_meta=expected, schema=schema)
@@ -122,13 +194,13 @@ class PolicyBank:
             return got
 
         policies = []
-        for i in range(space.n_combinations):
+        for i in slots:
             p = make_learner()
             p.load_state_dict(part(f"combination{i}."))
             policies.append(p)
         rp = make_learner()
         rp.load_state_dict(part("random."))
-        return cls(space, action_names, policies, rp, meta, outcomes)
+        return cls(space, action_names, policies, rp, meta, outcomes, combinations)
 
 
 def learner_schema(learner: Learner) -> dict[str, ArraySpec]:

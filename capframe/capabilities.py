@@ -16,8 +16,16 @@ import numpy as np
 from capframe.diagnostics import comma_hint
 from capframe.errors import ConfigError
 
-#: Largest number of capabilities the exact joint representation accepts (2**16 floats).
+#: Largest number of capabilities the exact joint model accepts (2**16 floats per belief);
+#: beyond it the factored model (``capability_model = "factored"``).
 MAX_EXACT_CAPABILITIES = 16
+
+#: Largest number of capabilities a space holds (a combination index is a 64-bit integer).
+MAX_CAPABILITIES = 62
+
+#: Largest ``k`` whose ``2**k`` combinations may be listed (:attr:`CapabilitySpace.bits`,
+#: names, a dense prior): ``2**20`` rows.
+MAX_LISTED_CAPABILITIES = 20
 
 
 def _names(value) -> tuple:
@@ -30,10 +38,10 @@ def _names(value) -> tuple:
 def _check_names(instance, attribute, value):
     if not value:
         raise ValueError("a capability space needs at least one capability name")
-    if len(value) > MAX_EXACT_CAPABILITIES:
+    if len(value) > MAX_CAPABILITIES:
         raise ValueError(
-            f"{len(value)} capabilities give 2**{len(value)} combinations; the exact joint "
-            f"model supports at most {MAX_EXACT_CAPABILITIES}"
+            f"{len(value)} capabilities; a capability space holds at most {MAX_CAPABILITIES} "
+            "(a combination is a 64-bit integer)"
         )
     for name in value:
         if not isinstance(name, str) or not name or "+" in name or name == "none":
@@ -65,6 +73,7 @@ class CapabilitySpace:
     @property
     def bits(self) -> np.ndarray:
         """``(2**k, k)`` array of 0/1: ``bits[i, j] = 1`` when combination ``i`` has capability ``j``."""
+        self._listable("bits")
         idx = np.arange(self.n_combinations)[:, None]
         return ((idx >> np.arange(self.k)[None, :]) & 1).astype(np.float64)
 
@@ -77,6 +86,7 @@ class CapabilitySpace:
     @property
     def combination_names(self) -> tuple[str, ...]:
         """Names of all combinations, by index."""
+        self._listable("combination_names")
         return tuple(self.combination_name(i) for i in range(self.n_combinations))
 
     def combination_index(self, spec: str | int | Iterable[str] | Sequence[bool]) -> int:
@@ -141,6 +151,12 @@ class CapabilitySpace:
             )
         b = self.bits
         return b @ np.log(p) + (1 - b) @ np.log1p(-p)
+
+    def _listable(self, what: str) -> None:
+        if self.k > MAX_LISTED_CAPABILITIES:
+            raise ConfigError(f"{what}: k = {self.k} capabilities give 2**{self.k} "
+                              f"combinations, too many to list (at most k = "
+                              f"{MAX_LISTED_CAPABILITIES}); use per-capability marginals")
 
     def _check_index(self, index: int) -> None:
         if not 0 <= index < self.n_combinations:

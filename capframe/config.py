@@ -12,6 +12,7 @@ from typing import Any
 import attrs
 
 from capframe.bank import BankBuilder
+from capframe.config_checks import combination_problems, evidence_problems, scale_problems
 from capframe.agent import AGENTS, INITS, AgentParams, PretrainParams
 from capframe.errors import ConfigError, PluginError, UnknownComponentError
 from capframe.registry import ComponentSpec, Registry, parse_attrs
@@ -35,7 +36,11 @@ class ExperimentParams:
     agents: tuple[str, ...] = attrs.field(default=AGENTS, converter=tuple, validator=_agents)
     """Which of rl, rlc, rlc-kexp to run."""
     combinations: tuple[str, ...] = attrs.field(default=(), converter=tuple)
-    """The persons' combinations (names like ``fast+open``/``none``); empty: all ``2**k``."""
+    """The persons' combinations (names like ``fast+open``/``none``); empty: all ``2**k``,
+    or ``persons`` sampled ones."""
+    persons: int = attrs.field(default=0, validator=non_negative)
+    """With ``combinations`` empty: this many distinct persons, each capability present or
+    absent with probability 1/2, drawn from the seed (0: every one of the ``2**k``)."""
     init: str = attrs.field(default="random", validator=one_of(INITS))
     """Initial value function: ``random`` (paper Fig. 2b) or ``all-capable`` (Fig. 2a)."""
     workers: int = attrs.field(default=0, validator=non_negative)
@@ -312,10 +317,11 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
     evidence = _evidence(registry, data.get("evidence", recommended_evidence()), experiment,
                          problems)
     if task is not None and experiment is not None:
-        problems.extend(_combination_problems(task, experiment))
+        problems.extend(combination_problems(task, experiment))
     person = _person(data.get("person"), task, experiment, problems)
     if task is not None:
-        problems.extend(_evidence_problems(evidence, task, learner))
+        problems.extend(evidence_problems(evidence, task, learner))
+        problems.extend(scale_problems(task, model, evidence, experiment, pretrain))
     if problems:
         raise ConfigError(problems, source=source or None)
     return ExperimentConfig(seed=seed, experiment=experiment, agent=agent, pretrain=pretrain,
@@ -367,19 +373,6 @@ def _evidence(registry: Registry, ev_tables: Any, experiment, problems: list[str
     return evidence
 
 
-def _combination_problems(task: Component, experiment: ExperimentParams) -> list[str]:
-    space = task.spec.factory(task.params).capability_space
-    problems = []
-    for field in ("combinations", "plot_combinations"):
-        for c in getattr(experiment, field):
-            try:
-                space.combination_index(c)
-            except ConfigError:
-                problems.append(f"experiment.{field}: unknown combination {c!r}; valid: "
-                                f"{', '.join(space.combination_names)}")
-    return problems
-
-
 def effective_config(cfg: ExperimentConfig) -> dict[str, Any]:
     """Everything that decides a run's results, defaults filled in: what ``--resume``
     compares (a key set to its default is the same config) and the manifest records.
@@ -403,23 +396,6 @@ def effective_config(cfg: ExperimentConfig) -> dict[str, Any]:
             else attrs.asdict(cfg.person.task_params),
             "changes": [attrs.asdict(c) for c in cfg.person.changes]},
     }
-
-
-def _evidence_problems(evidence, task: Component, learner) -> list[str]:
-    """What a source needs of the task, checked before anything runs: a source with
-    ``config_problems(task)`` lists what the task lacks (e.g. a transition model)."""
-    problems = []
-    probe = None
-    for i, c in enumerate(evidence):
-        if not c.enabled:
-            continue
-        check = getattr(c.spec.params, "config_problems", None)
-        if check is None:
-            continue
-        if probe is None:
-            probe = task.spec.factory(task.params)
-        problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in check(c.params, probe))
-    return problems
 
 
 MAX_CONFIG_BYTES = 1 << 20

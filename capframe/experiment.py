@@ -20,7 +20,7 @@ import attrs
 
 from capframe import seeding
 from capframe.agent import AGENTS, pretrain_policy, run_online
-from capframe.bank import PolicyBank
+from capframe.bank import PolicyBank, bank_combinations
 from capframe.checkpoint import sha256_file
 from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
@@ -59,8 +59,11 @@ def make_session(cfg: ExperimentConfig, task, bank, *, rng=None,
     (pre-training's task, for sources that model each combination's person)."""
     space = task.capability_space
     a = cfg.agent
-    model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space,
-                                              log_prior=space.independent_log_prior(a.prior))
+    if getattr(cfg.capability_model.params, "factored", False):  # never 2**k numbers
+        prior = {"prior": a.prior}
+    else:
+        prior = {"log_prior": space.independent_log_prior(a.prior)}
+    model = cfg.capability_model.spec.factory(cfg.capability_model.params, space=space, **prior)
     used = [c for c in cfg.evidence if c.enabled]
     return Session.from_task(
         task, model, [c.spec.factory(c.params) for c in used], bank=bank,
@@ -76,7 +79,12 @@ def make_learner(cfg: ExperimentConfig, task):
 
 
 def combinations(cfg: ExperimentConfig, space) -> list[int]:
+    """The online persons: those named, ``experiment.persons`` sampled ones (each
+    capability present with probability 1/2, distinct, in increasing order; drawn from the
+    seed alone), or all ``2**k``."""
     names = cfg.experiment.combinations
+    if not names and cfg.experiment.persons:
+        return seeding.sampled_persons(space.k, cfg.experiment.persons, cfg.seed)
     if not names:
         return list(range(space.n_combinations))
     return [space.combination_index(n) for n in names]
@@ -119,8 +127,10 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -
     space = probe.capability_space
     n = space.n_combinations
     p = cfg.pretrain
-    rand_eps = p.random_episodes or p.episodes * n
-    jobs = [(cfg, c, p.episodes) for c in range(n)] + [(cfg, None, rand_eps)]
+    designed = bank_combinations(p.combinations, space, probe.requirement_matrix)
+    combos = list(range(n)) if designed is None else designed
+    rand_eps = p.random_episodes or p.episodes * len(combos)
+    jobs = [(cfg, c, p.episodes) for c in combos] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
     progress.phase("pre-training", len(jobs))
     if cfg.experiment.engine != "loop" and cfg.learner.name == "tabular-q" and \
@@ -143,30 +153,33 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -
         lr.load_state_dict(state)
         return lr
 
-    policies = [learner_from(results[c]) for c in range(n)]
+    policies = [learner_from(results[c]) for c in combos]
     random_policy = learner_from(results[None])
     meta = bank_meta(cfg)
     meta.update(pretrain=attrs.asdict(p), seed=cfg.seed,
-                greedy_returns=bank_quality(cfg, space, policies, random_policy))
-    return PolicyBank(space, probe.action_names, policies, random_policy, meta, outcomes)
+                greedy_returns=bank_quality(cfg, space, policies, random_policy, combos=combos))
+    return PolicyBank(space, probe.action_names, policies, random_policy, meta, outcomes,
+                      designed)
 
 
-def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes: int = 100
-                 ) -> dict[str, dict[str, float]]:
-    """Mean greedy return of every pre-trained policy with every person (rows: the policy,
-    columns: the person), on seeded evaluation episodes. Policy ``c`` should do best with
-    person ``c``: Eq. 4 assumes ``pi*(. | s, c)`` is optimal for ``c``."""
+def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes: int = 100,
+                 combos: list[int] | None = None) -> dict[str, dict[str, float]]:
+    """Mean greedy return of every pre-trained policy with every person it was trained
+    for (rows: the policy, columns: the person; ``combos``: a designed bank's), on seeded
+    evaluation episodes. Policy ``c`` should do best with person ``c``: Eq. 4 assumes
+    ``pi*(. | s, c)`` is optimal for ``c``."""
     from capframe.agent import greedy_return
 
+    combos = list(range(space.n_combinations)) if combos is None else combos
     table = {}
-    named = [(space.combination_name(c), pol) for c, pol in enumerate(policies)]
+    named = [(space.combination_name(c), pol) for c, pol in zip(combos, policies)]
     named.append(("random", random_policy))
     for name, pol in named:
         table[name] = {
             space.combination_name(c): round(greedy_return(
                 make_task(cfg, capabilities=c), pol, episodes,
                 seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, space.n_combinations + 1, c)), 2)
-            for c in range(space.n_combinations)}
+            for c in combos}
     return table
 
 
@@ -175,7 +188,10 @@ def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
         return cfg.learner.bank.load(cfg, path)
     probe = make_task(cfg)
     return PolicyBank.load(path, probe.capability_space, probe.action_names,
-                           lambda: make_learner(cfg, probe), expected_meta=bank_meta(cfg))
+                           lambda: make_learner(cfg, probe), expected_meta=bank_meta(cfg),
+                           combinations=bank_combinations(cfg.pretrain.combinations,
+                                                          probe.capability_space,
+                                                          probe.requirement_matrix))
 
 
 # ------------------------------------------------------------------------------------------
@@ -363,9 +379,9 @@ def _policy_bank(cfg: ExperimentConfig, rd: RunDir, bank_path, resume: bool, wor
     t0 = time.perf_counter()
     bank = pretrain(cfg, workers, progress)
     bank.save(bank_file)
-    log(f"pre-trained {bank.space.n_combinations + 1} policies in "
+    log(f"pre-trained {len(bank.policies) + 1} policies in "
         f"{time.perf_counter() - t0:.1f} s -> {bank_file}")
-    for person in bank.space.combination_names:
+    for person in bank.meta["greedy_returns"]["random"]:
         scores = {pol: row[person] for pol, row in bank.meta["greedy_returns"].items()
                   if pol != "random"}
         best = max(scores, key=scores.get)

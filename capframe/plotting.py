@@ -107,10 +107,16 @@ def _thin(steps: np.ndarray, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return steps[keep], means[keep]
 
 
+MAX_PLOTTED_PERSONS = 16
+"""Default ``plot_combinations``: the persons run who lack a capability, at most this many."""
+
+
 def plot_all(out: Path, cfg, space, returns=None, estimates=None) -> list[Path]:
+    from capframe.experiment import combinations
+
     combos = list(cfg.experiment.plot_combinations) or [
-        n for n in space.combination_names if n != space.combination_name(space.n_combinations - 1)
-    ]
+        space.combination_name(c) for c in combinations(cfg, space)
+        if c != space.n_combinations - 1][:MAX_PLOTTED_PERSONS]
     paths = [plot_returns(out, cfg.experiment.early_episodes, cfg.task.name, returns)]
     p = plot_estimates(out, space, combos, cfg.agent.threshold, data=estimates)
     if p:

@@ -15,6 +15,7 @@ PRETRAIN = 0
 ENVIRONMENT = 1
 AGENT = 2
 EVIDENCE = 3
+PERSONS = 4
 
 
 def seed_sequence(root: int, purpose: int, *indices: int) -> np.random.SeedSequence:
@@ -33,3 +34,17 @@ def python_rng(root: int, purpose: int, *indices: int) -> random.Random:
 
 def numpy_rng(root: int, purpose: int, *indices: int) -> np.random.Generator:
     return np.random.default_rng(seed_sequence(root, purpose, *indices))
+
+
+def sampled_persons(k: int, n: int, seed: int) -> list[int]:
+    """``n`` distinct combinations of ``k`` capabilities, uniformly at random: the first
+    ``n`` distinct draws of the seed's stream, sorted."""
+    rng = numpy_rng(seed, PERSONS, k)
+    weights = [1 << j for j in range(k)]
+    got: dict[int, None] = {}
+    while len(got) < min(n, 1 << k):
+        for row in rng.integers(0, 2, size=(n, k)).tolist():
+            got.setdefault(sum(w for w, b in zip(weights, row) if b))
+            if len(got) == n:
+                break
+    return sorted(got)

@@ -13,7 +13,7 @@ capabilities have a marginal below the threshold ``d``.
 
 from __future__ import annotations
 
-import math
+import copy
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,6 +21,8 @@ import numpy as np
 
 from capframe.capabilities import CapabilitySpace, enabled_from_marginals
 from capframe.errors import ConfigError, EvidenceError
+from capframe.factors import DENSE_LIMIT, check_factors, expand
+from capframe.session_inputs import _flags, _index, _real, _short, as_row
 from capframe.interfaces import CapabilityModel, EvidenceBatch, EvidenceContext, EvidenceSource
 
 
@@ -41,39 +43,21 @@ def _reads(source: EvidenceSource) -> frozenset[str]:
     return declared
 
 
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "..."
+def _gives_factors(source: EvidenceSource) -> bool:
+    """Whether ``source`` overrides :meth:`EvidenceSource.log_likelihood_factors`."""
+    method = getattr(type(source), "log_likelihood_factors", None)
+    return method is not None and method is not EvidenceSource.log_likelihood_factors
 
 
-def _index(value: Any, name: str, n: int) -> None:
-    """Raise the :class:`EvidenceError` for ``value``, which failed the fast check for an
-    index in ``0..n - 1``; return if it is valid after all (a numpy integer)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise EvidenceError(f"observe: {name} must be an integer index in 0..{n - 1}, got "
-                            f"{_short(value)} ({type(value).__name__})")
-    if not 0 <= value < n:
-        raise EvidenceError(f"observe: {name} {value!r} is out of range; valid: 0..{n - 1}")
-
-
-def _flags(**flags: Any) -> None:
-    for name, value in flags.items():
-        if not isinstance(value, (bool, np.bool_)):
-            raise EvidenceError(f"observe: {name} must be a bool (True or False), got "
-                                f"{_short(value)} ({type(value).__name__})")
-
-
-def _real(value: Any) -> None:
-    ok = not isinstance(value, (bool, np.bool_)) and \
-        isinstance(value, (int, float, np.integer, np.floating))
-    if ok:
-        try:
-            ok = math.isfinite(float(value))
-        except OverflowError:  # an int beyond the float range
-            ok = False
-    if not ok:
-        raise EvidenceError(f"observe: reward must be a finite real number, got "
-                            f"{_short(value)} ({type(value).__name__})")
+def _check_scale(sources, k: int) -> None:
+    """Beyond ``DENSE_LIMIT`` capabilities every source must give factors."""
+    dense = [getattr(s, "name", type(s).__name__) for s in sources if not _gives_factors(s)]
+    if dense and k > DENSE_LIMIT:
+        raise ConfigError(
+            f"evidence source(s) {dense} score all 2**{k} combinations (log_likelihood), "
+            f"too many at k = {k} (at most {DENSE_LIMIT}); with capability_model = "
+            "\"factored\" use sources that give factors over C(a) (log_likelihood_factors), "
+            "such as \"outcome\"")
 
 
 def _weights(weights: Sequence[float] | None, n_sources: int) -> list[float]:
@@ -113,9 +97,11 @@ class Session:
                               f"got {self.requirements.shape}")
         self.n_actions = self.requirements.shape[0]
         self.model = model
+        self.factored = bool(getattr(model, "factored", False))
+        """Whether the model takes factors (:mod:`capframe.factors`), asked of each source."""
         self.sources = list(sources)
-        self.weights = _weights(weights, len(self.sources))
-        """Tempering per source: ``log post = log prior + sum_s w_s L_s``."""
+        _check_scale(self.sources, space.k)
+        self.weights = _weights(weights, len(self.sources))  # log post = log prior + sum w_s L_s
         self._weighted = any(w != 1.0 for w in self.weights)
         self._reads = [_reads(src) for src in self.sources]
         self._informative = [src.informativeness for src in self.sources
@@ -133,7 +119,7 @@ class Session:
         self.record_contributions = record_contributions
         if context is None:  # sources still learn the spaces (and fail early if they need more)
             context = EvidenceContext(capability_space=space, n_actions=self.n_actions,
-                                      requirements=self.requirements)
+                                      requirements=self.requirements, factored=self.factored)
         for src in self.sources:
             src.bind(context)
         self.n_states = _n_states(n_states, context)
@@ -141,8 +127,7 @@ class Session:
         ``0..n_states - 1``; 0: observations of any kind, unchecked. Default: the task's
         ``n_discrete_states`` (with :meth:`from_task`), else 0."""
         self._clear_pending()
-        self.n_evidence = 0
-        """Non-exploratory pairs used as evidence so far (Alg. 1's ``j``)."""
+        self.n_evidence = 0  # non-exploratory pairs used as evidence so far (Alg. 1's j)
         self.n_steps = 0
         """Steps recorded so far (with a source that reads exploratory steps: every step;
         otherwise equal to :attr:`n_evidence`)."""
@@ -154,6 +139,7 @@ class Session:
         more than Bayes, e.g. forgetting, is not replayed) and ``after`` (the model's update
         with all sources)."""
         self._by_pattern: dict[int, tuple[np.ndarray, list[int]]] = {}
+        self._greedy = None
         self._refresh_mask()
 
     @classmethod
@@ -167,7 +153,8 @@ class Session:
         ctx = EvidenceContext(capability_space=task.capability_space,
                               n_actions=task.action_space.n, bank=bank, task=task,
                               requirements=task.requirement_matrix, rng=rng,
-                              simulator=simulator, initial_policy=initial_policy)
+                              simulator=simulator, initial_policy=initial_policy,
+                              factored=bool(getattr(model, "factored", False)))
         return cls(task.capability_space, task.requirement_matrix, model, sources,
                    context=ctx, **kwargs)
 
@@ -245,7 +232,7 @@ class Session:
         if enabled is None or enabled is self.enabled_actions:
             row = self.enabled_mask  # shared, read-only bool row
         else:
-            row = self._as_row(enabled)
+            row = as_row(enabled, self.n_actions)
         if exploratory and not self.wants_exploratory:
             return False
         if outcomes:
@@ -291,50 +278,6 @@ class Session:
             _flags(terminated=terminated, truncated=truncated)
         return True
 
-    def _as_row(self, enabled) -> np.ndarray:
-        """``enabled`` (action indices or a bool mask) as a new bool row, checked."""
-        n = self.n_actions
-        if type(enabled) is list:  # the usual case: Python ints in range
-            for a in enabled:
-                if type(a) is not int or not 0 <= a < n:
-                    break
-            else:
-                row = np.zeros(n, dtype=bool)
-                row[enabled] = True
-                return row
-        what = (f"observe: enabled must be a sequence of integer action indices in "
-                f"0..{n - 1} or a bool mask of length {n}")
-        if isinstance(enabled, (str, bytes)) or not isinstance(enabled, (Sequence, np.ndarray)):
-            raise EvidenceError(f"{what}, got {type(enabled).__name__} {_short(enabled)}")
-        if not isinstance(enabled, np.ndarray):
-            bools = [isinstance(a, (bool, np.bool_)) for a in enabled]
-            if any(bools) and not all(bools):
-                raise EvidenceError(f"{what}, got a mix of bools and integers: "
-                                    f"{_short(enabled)}")
-        try:
-            arr = np.asarray(enabled)
-        except (ValueError, TypeError) as exc:  # ragged
-            raise EvidenceError(f"{what}, got {_short(enabled)} ({exc})") from None
-        if arr.ndim != 1:
-            raise EvidenceError(f"{what} (1-d), got shape {arr.shape}")
-        if arr.dtype == bool:
-            if len(arr) != n:
-                raise EvidenceError(f"observe: enabled is a bool mask of length {len(arr)}; "
-                                    f"expected length {n} (one entry per action)")
-            return arr.copy()
-        if arr.size == 0:
-            return np.zeros(n, dtype=bool)
-        if arr.dtype.kind not in "iu":
-            raise EvidenceError(f"{what}; got dtype {arr.dtype}: {_short(enabled)} (a float "
-                                "index is never rounded)")
-        bad = arr[(arr < 0) | (arr >= n)]
-        if bad.size:
-            raise EvidenceError(f"observe: enabled holds action index {bad[0].item()!r}, out "
-                                f"of range; valid: 0..{n - 1}")
-        row = np.zeros(n, dtype=bool)
-        row[arr] = True
-        return row
-
     def _mask_rows(self) -> np.ndarray:
         first = self._enabled[0]
         if all(e is first for e in self._enabled):
@@ -369,16 +312,13 @@ class Session:
                               self._mask_rows(), self.n_evidence - self._pending_greedy,
                               self._extras, exploratory=explored, **outcomes)
         self._clear_pending()
-        greedy = None
+        if self.factored:
+            self._flush_factored(batch)
+            return
         total = np.zeros(self.space.n_combinations)
         parts = []
         for i, src in enumerate(self.sources):
-            if "exploratory" in self._reads[i]:
-                view = batch
-            else:  # Alg. 1: the non-exploratory pairs only
-                if greedy is None:
-                    greedy = batch.greedy()
-                view = greedy
+            view = self._view(i, batch)
             if len(view) == 0:  # nothing this source reads: no evidence from it
                 parts.append((src, np.zeros(self.space.n_combinations)))
                 continue
@@ -398,6 +338,67 @@ class Session:
                     "step": self.n_evidence, "source": getattr(src, "name", "?"), "L": ll,
                     "before": before, "alone": self._marginals_of(log_prior + ll),
                     "after": after})
+
+    def _view(self, i: int, batch: EvidenceBatch) -> EvidenceBatch:
+        """What source ``i`` reads of ``batch``: all of it, or (Alg. 1) the
+        non-exploratory pairs only."""
+        if "exploratory" in self._reads[i]:
+            return batch
+        if self._greedy is None or self._greedy[0] is not batch:
+            self._greedy = (batch, batch.greedy())
+        return self._greedy[1]
+
+    def _flush_factored(self, batch: EvidenceBatch) -> None:
+        """The factored model's update: every source's factors (a source without
+        ``log_likelihood_factors`` gives its dense vector as one factor over every
+        capability, small k only), tempered, in one :meth:`update_factors`."""
+        k = self.space.k
+        every = tuple(range(k))
+        factors, parts = [], []
+        for i, src in enumerate(self.sources):
+            view = self._view(i, batch)
+            name = getattr(src, "name", type(src).__name__)
+            if len(view) == 0:
+                parts.append((src, []))
+                continue
+            if _gives_factors(src):
+                got = check_factors(src.log_likelihood_factors(view), k, name, self.n_evidence)
+            else:
+                ll = np.asarray(src.log_likelihood(view), dtype=np.float64)
+                self._check(ll, name)
+                got = [(every, ll)]
+            if self._weighted and self.weights[i] != 1.0:
+                got = [(scope, self.weights[i] * t) for scope, t in got]
+            factors.extend(got)
+            parts.append((src, got))
+        before = self._marginals if self.record_contributions else None
+        snapshot = copy.deepcopy(self.model) if self.record_contributions else None
+        names = "+".join(getattr(s, "name", "?") for s in self.sources)
+        self.add_factors(factors, names)
+        if self.record_contributions:
+            for src, got in parts:
+                alone = copy.deepcopy(snapshot)
+                alone.update_factors(got)
+                self.contributions.append({
+                    "step": self.n_evidence, "source": getattr(src, "name", "?"),
+                    "L": got, "before": before, "alone": alone.marginals,
+                    "after": self._marginals})
+
+    def add_factors(self, factors, source: str = "external") -> None:
+        """Add evidence as factors ``(scope, table)`` (:mod:`capframe.factors`), checked,
+        immediately: multiplied into a factored model as they are, expanded into
+        ``2**k`` numbers for a dense one."""
+        factors = check_factors(factors, self.space.k, source, self.n_evidence)
+        try:
+            if self.factored:
+                self.model.update_factors(factors)
+            else:
+                self.model.update(expand(factors, self.space.k))
+        except EvidenceError as exc:
+            raise EvidenceError(f"evidence from {source!r} at step {self.n_evidence}: {exc}"
+                                ) from None
+        self.n_updates += 1
+        self._refresh_mask()
 
     def _marginals_of(self, log_p: np.ndarray) -> np.ndarray:
         """Marginals of an unnormalised log belief (what one source alone would make)."""

@@ -10,6 +10,17 @@ import numpy as np
 class CapabilityModel(abc.ABC):
     """A posterior over the ``2**k`` combinations, updated from log-likelihood vectors."""
 
+    factored: bool = False
+    """True for a model that takes evidence as factors (:meth:`update_factors`) and never
+    holds ``2**k`` numbers: the session then asks every source for its factors."""
+
+    def update_factors(self, factors) -> None:
+        """Bayes with evidence as ``(scope, table)`` factors (:mod:`capframe.factors`),
+        checked by the caller. Default: their expansion into ``2**k`` numbers."""
+        from capframe.factors import expand
+
+        self.update(expand(factors, len(self.marginals)))
+
     @abc.abstractmethod
     def reset(self, log_prior: np.ndarray | None = None) -> None:
         """Back to the prior (or to ``log_prior``, a length-``2**k`` vector)."""

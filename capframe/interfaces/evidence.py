@@ -143,6 +143,11 @@ class EvidenceContext:
     :attr:`rng`); the online ``task``'s own person is the hidden truth. Set by the
     experiment and the evidence kit; ``None`` in a session built without one: a source that
     needs it then uses ``task``'s class and parameters."""
+    factored: bool = False
+    """Whether the session's capability model takes factors
+    (:meth:`EvidenceSource.log_likelihood_factors`): a source that has them then builds what
+    they need (tables per pattern of ``C(a)``) and never enumerates the ``2**k``
+    combinations."""
 
 
 class EvidenceSource(abc.ABC):
@@ -175,3 +180,12 @@ class EvidenceSource(abc.ABC):
     @abc.abstractmethod
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         """A float vector of length ``2**k``."""
+
+    def log_likelihood_factors(self, batch: EvidenceBatch) -> list:
+        """Optional: the same evidence as factors, a list of ``(scope, table)`` pairs, each
+        table ``2**len(scope)`` log-likelihoods over the patterns of the capabilities in
+        ``scope`` (:mod:`capframe.factors`). A source that overrides this is asked for it
+        when the session's capability model is factored (``context.factored``), and works
+        at any ``k``; one that does not gives its dense vector, as one factor over every
+        capability (at most ``k = 20``)."""
+        raise NotImplementedError

@@ -59,6 +59,7 @@ import numpy as np
 
 import capframe
 from capframe.errors import ConfigError
+from capframe.factors import expand
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
 from capframe.validators import one_of, positive
@@ -222,18 +223,29 @@ class OutcomeTable:
         """``models[c]``: a :class:`capframe.planning.TabularModel` per combination."""
         table = cls(len(models), n_actions, "model")
         for c, model in enumerate(models):
-            probs = np.asarray(model.probs, dtype=np.float64)
-            n, n_a, _ = probs.shape
-            if n_a != n_actions:
-                raise ConfigError(f"outcome evidence: the transition model has {n_a} actions, "
-                                  f"the task {n_actions}")
-            s_idx, a_idx, s2_idx = np.nonzero(probs > 0)
-            for s, a, s2 in zip(s_idx.tolist(), a_idx.tolist(), s2_idx.tolist()):
-                table.add(c, s * n_actions + a, (s2, False), strength * float(probs[s, a, s2]))
-            end = 1.0 - probs.sum(axis=2)
-            for s, a in zip(*np.nonzero(end > 1e-12)):
-                table.add(c, int(s) * n_actions + int(a), (-1, True), strength * float(end[s, a]))
+            table.add_model(model, c, strength)
         return table.freeze()
+
+    def add_model(self, model, column: int, strength: float, actions=None) -> None:
+        """``model``'s outcomes (a :class:`capframe.planning.TabularModel`) as ``strength``
+        pseudo-observations per ``(s, a)`` into ``column``; only ``actions`` if given."""
+        probs = np.asarray(model.probs, dtype=np.float64)
+        n, n_a, _ = probs.shape
+        if n_a != self.n_actions:
+            raise ConfigError(f"outcome evidence: the transition model has {n_a} actions, "
+                              f"the task {self.n_actions}")
+        if actions is not None:
+            keep = np.zeros(n_a, dtype=bool)
+            keep[list(actions)] = True
+            probs = np.where(keep[None, :, None], probs, 0.0)
+        s_idx, a_idx, s2_idx = np.nonzero(probs > 0)
+        for s, a, s2 in zip(s_idx.tolist(), a_idx.tolist(), s2_idx.tolist()):
+            self.add(column, s * n_a + a, (s2, False), strength * float(probs[s, a, s2]))
+        end = 1.0 - probs.sum(axis=2)
+        if actions is not None:
+            end[:, ~keep] = 0.0
+        for s, a in zip(*np.nonzero(end > 1e-12)):
+            self.add(column, int(s) * n_a + int(a), (-1, True), strength * float(end[s, a]))
 
 
 class OutcomeEvidence(EvidenceSource):
@@ -246,11 +258,19 @@ class OutcomeEvidence(EvidenceSource):
         self.params = params or OutcomeEvidenceParams()
         self.table: OutcomeTable | None = None
         self._online: dict = {}
+        self._scopes = None
+        """Bound for a factored model: per action, ``C(a)``'s capability indices."""
 
     # -- binding --------------------------------------------------------------------------
     def bind(self, context) -> None:
         super().bind(context)
-        self.table = self._table_for(context)
+        self._scopes = None
+        if getattr(context, "factored", False):
+            from capframe_plugins.evidence.outcome_factored import pattern_table
+
+            self.table, self._scopes = pattern_table(self, context)
+        else:
+            self.table = self._table_for(context)
         self._online = {}
         self._info = {}
         self._n = context.capability_space.n_combinations
@@ -336,11 +356,13 @@ class OutcomeEvidence(EvidenceSource):
             else:
                 cols, totals, pooled = entry
                 alpha, beta = self.params.alpha, self.params.beta
+                width = len(totals) if self._scopes is None else \
+                    1 << len(self._scopes[int(action)])
                 shared = 0.0
                 for counts, m in cols.values():
                     pool = m / (pooled + beta)
                     shared += min((n + alpha * pool) / (t + alpha)
-                                  for n, t in zip(counts, totals))
+                                  for n, t in zip(counts[:width], totals[:width]))
                 v = max(0.0, 1.0 - shared)
             memo[sa] = v
         return v
@@ -352,7 +374,11 @@ class OutcomeEvidence(EvidenceSource):
         return OutcomeArrays(self, n_states, self.table.n_actions, runs)
 
     # -- scoring --------------------------------------------------------------------------
-    def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+    def _steps(self, batch: EvidenceBatch):
+        """Per step with a model entry: ``(action, counts, totals, prior, floor, n)``, the
+        terms of ``P_c(o) = keep (counts[c] + prior) / (totals[c] + n + alpha) + floor``
+        for its outcome ``o``; the online counts are updated after each yield
+        (``adapt``)."""
         table = self.table
         if table is None:
             raise ConfigError("evidence 'outcome' was not bound to a task (Session binds it)")
@@ -361,13 +387,9 @@ class OutcomeEvidence(EvidenceSource):
                               "(Session.observe(..., next_observation=..., reward=...))")
         p = self.params
         alpha, beta, lapse, adapt = p.alpha, p.beta, p.lapse, p.adapt
-        keep = 1.0 - lapse
-        n_comb = self._n
-        total = [0.0] * n_comb
         entries, n_actions, key_of = table.entries, table.n_actions, table.key
         online = self._online
-        log = math.log
-        zeros = (0.0,) * n_comb
+        zeros = (0.0,) * table.n_combinations
         for s, a, s2, r, t in zip(batch.observations, batch.actions.tolist(),
                                   batch.next_observations, batch.rewards.tolist(),
                                   batch.terminated.tolist()):
@@ -387,16 +409,46 @@ class OutcomeEvidence(EvidenceSource):
                 n_o = n = 0.0
             else:
                 n_o, n = seen[0].get(key, 0.0), seen[1]
-            prior = alpha * pool + n_o
-            floor = lapse * pool
-            for c in range(n_comb):
-                total[c] += log(keep * (counts[c] + prior) / (totals[c] + n + alpha) + floor)
+            yield a, counts, totals, alpha * pool + n_o, lapse * pool, n
             if adapt:
                 if seen is None:
                     seen = online[sa] = [{}, 0.0]
                 seen[0][key] = n_o + 1.0
                 seen[1] = n + 1.0
+
+    def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
+        if self._scopes is not None:  # bound for a factored model: tables per pattern
+            return expand(self.log_likelihood_factors(batch), self.context.capability_space.k)
+        keep, alpha = 1.0 - self.params.lapse, self.params.alpha
+        n_comb = self._n
+        total = [0.0] * n_comb
+        log = math.log
+        for _a, counts, totals, prior, floor, n in self._steps(batch):
+            for c in range(n_comb):
+                total[c] += log(keep * (counts[c] + prior) / (totals[c] + n + alpha) + floor)
         return np.array(total)
+
+    def log_likelihood_factors(self, batch: EvidenceBatch) -> list:
+        """One factor per requirement set ``C(a)`` met in the batch, over its patterns
+        (a step of an action that requires nothing is the same for every person). Needs
+        a session whose model is factored (the tables are per pattern)."""
+        if self._scopes is None:
+            raise ConfigError("evidence 'outcome' gives factors only when bound with "
+                              "context.factored (a factored capability model)")
+        keep, alpha = 1.0 - self.params.lapse, self.params.alpha
+        scopes = self._scopes
+        out: dict[tuple, list[float]] = {}
+        log = math.log
+        for a, counts, totals, prior, floor, n in self._steps(batch):
+            scope = scopes[a]
+            if not scope:
+                continue
+            acc = out.get(scope)
+            if acc is None:
+                acc = out[scope] = [0.0] * (1 << len(scope))
+            for c in range(len(acc)):
+                acc[c] += log(keep * (counts[c] + prior) / (totals[c] + n + alpha) + floor)
+        return [(scope, np.array(v)) for scope, v in out.items()]
 
 
 def _declares_model(task) -> bool:

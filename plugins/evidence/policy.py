@@ -57,6 +57,8 @@ REPEATS = ("every", "once", "learned")
 class PolicyEvidenceParams:
     """Likelihood model of the pre-trained policies."""
 
+    needs_every_policy = True  # a class attribute: refused with a designed bank
+
     renamed_keys = {"epsilon": "mixture"}
     """Old config keys, still accepted: ``epsilon`` clashed with the agent's exploration."""
 

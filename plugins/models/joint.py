@@ -15,7 +15,7 @@ import attrs
 import numpy as np
 
 import capframe
-from capframe.capabilities import CapabilitySpace
+from capframe.capabilities import MAX_EXACT_CAPABILITIES, CapabilitySpace
 from capframe.errors import EvidenceError
 from capframe.interfaces import CapabilityModel
 from capframe.registry import ComponentSpec
@@ -38,6 +38,10 @@ def _change_rate(instance, attribute, value):
     if not 0.0 <= value < 0.5:
         raise ValueError(f"change_rate must lie in [0, 0.5), got {value!r}")
 
+
+VECTORS_PER_BELIEF = 11
+"""Peak float64 vectors of length ``2**k`` one joint model holds while updating (11.1
+measured with tracemalloc at k = 16, change_rate 1e-4)."""
 
 SMALL_LIMIT = 64
 """Up to this many combinations (k <= 6): the pure-Python and plain numpy paths; beyond it the
@@ -69,12 +73,27 @@ class JointParams:
     nothing tests any more drifts back towards the prior, where the robot tries it again.
     0: a person who never changes (the paper's exact Bayes)."""
 
+    def config_problems(self, task) -> list[str]:
+        """Refuses a ``k`` whose ``2**k`` combinations it cannot hold, with the memory."""
+        k = task.capability_space.k
+        if k <= MAX_EXACT_CAPABILITIES:
+            return []
+        need = VECTORS_PER_BELIEF * 8 * (1 << k)
+        return [f"the exact joint over k = {k} capabilities holds 2**{k} = {1 << k:,} "
+                f"combinations, about {VECTORS_PER_BELIEF} float64 vectors of that length per "
+                f"online run: {need / 2**30:,.1f} GiB each (it stops at k = "
+                f"{MAX_EXACT_CAPABILITIES}). Use capability_model name = \"factored\", "
+                "which holds k numbers plus its blocks"]
+
 
 class JointCapabilityModel(CapabilityModel):
     """Exact posterior over combinations. ``O(2**k)`` per update; fine to ``k = 16``."""
 
     def __init__(self, space: CapabilitySpace, log_prior: np.ndarray | None = None,
                  forgetting: float = 0.0, change_rate: float = 0.0):
+        if space.k > MAX_EXACT_CAPABILITIES:
+            raise EvidenceError(f"the exact joint stops at k = {MAX_EXACT_CAPABILITIES} "
+                                f"capabilities, got {space.k}; use the factored model")
         if not 0.0 <= forgetting < 1.0:
             raise EvidenceError(f"forgetting must lie in [0, 1), got {forgetting!r}")
         if not 0.0 <= change_rate < 0.5:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from capframe.capabilities import CapabilitySpace, enabled_from_marginals
-from capframe.errors import ConfigError
+from capframe.errors import ConfigError, EvidenceError
 
 
 @pytest.fixture
@@ -81,8 +81,33 @@ def test_invalid_capability_names_are_refused(names):
 
 
 def test_too_many_capabilities_refused():
-    with pytest.raises(ValueError, match="at most 16"):
-        CapabilitySpace([f"c{j}" for j in range(17)])
+    with pytest.raises(ValueError, match="at most 62"):
+        CapabilitySpace([f"c{j}" for j in range(63)])
+
+
+def test_a_large_space_refuses_to_list_its_combinations():
+    big = CapabilitySpace([f"c{j}" for j in range(24)])
+    assert big.n_combinations == 1 << 24 and big.combination_name(5) == "c0+c2"
+    for what in ("bits", "combination_names"):
+        with pytest.raises(ConfigError, match="too many to list"):
+            getattr(big, what)
+    with pytest.raises(ConfigError, match="too many to list"):
+        big.independent_log_prior(0.8)
+
+
+def test_the_exact_joint_refuses_k_beyond_16():
+    from capframe_plugins.models.joint import JointCapabilityModel, JointParams
+
+    big = CapabilitySpace([f"c{j}" for j in range(17)])
+    with pytest.raises(EvidenceError, match="stops at k = 16"):
+        JointCapabilityModel(big)
+
+    class Task30:
+        capability_space = CapabilitySpace([f"c{j}" for j in range(30)])
+
+    (problem,) = JointParams().config_problems(Task30())
+    assert "2**30 = 1,073,741,824" in problem and "88.0 GiB" in problem
+    assert "factored" in problem
 
 
 def test_independent_log_prior_paper_value(space):

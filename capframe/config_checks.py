@@ -1,0 +1,95 @@
+"""What a config asks of its task, checked before anything runs: combinations named, what
+each evidence source needs, and whether the estimator fits the task's ``k``."""
+
+from __future__ import annotations
+
+from capframe.bank import bank_combinations
+from capframe.capabilities import MAX_EXACT_CAPABILITIES
+from capframe.errors import ConfigError
+from capframe.factors import DENSE_LIMIT
+
+EVERY_PERSON_LIMIT = 4096
+"""``experiment.persons = 0`` runs every combination: refused beyond this many."""
+
+
+def combination_problems(task, experiment) -> list[str]:
+    space = task.spec.factory(task.params).capability_space
+    problems = []
+    valid = ", ".join(space.combination_names) if space.k <= 6 else \
+        f"capability names joined by '+' (or 'none') from {', '.join(space.names)}"
+    for field in ("combinations", "plot_combinations"):
+        for c in getattr(experiment, field):
+            try:
+                space.combination_index(c)
+            except ConfigError:
+                problems.append(f"experiment.{field}: unknown combination {c!r}; valid: "
+                                f"{valid}")
+    return problems
+
+
+def evidence_problems(evidence, task, learner) -> list[str]:
+    """What a source needs of the task, checked before anything runs: a source with
+    ``config_problems(task)`` lists what the task lacks (e.g. a transition model)."""
+    problems = []
+    probe = None
+    for i, c in enumerate(evidence):
+        if not c.enabled:
+            continue
+        check = getattr(c.spec.params, "config_problems", None)
+        if check is None:
+            continue
+        if probe is None:
+            probe = task.spec.factory(task.params)
+        problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in check(c.params, probe))
+    return problems
+
+
+def scale_problems(task, model, evidence, experiment, pretrain) -> list[str]:
+    """Whether the capability model, the evidence, the bank and the persons fit ``k``: the
+    model's own ``config_problems(task)`` (the exact joint beyond its ``k``), sources that
+    enumerate ``2**k`` combinations under a factored model at large ``k``, a source that
+    needs a policy per combination with a designed bank, and the number of persons."""
+    probe = task.spec.factory(task.params)
+    space = probe.capability_space
+    k, problems = space.k, []
+    check = getattr(model.spec.params, "config_problems", None) if model is not None else None
+    if check is not None:
+        problems.extend(f"capability_model ({model.name}): {p}"
+                        for p in check(model.params, probe))
+    factored = model is not None and getattr(model.params, "factored", False)
+    designed = pretrain is not None and \
+        bank_combinations(pretrain.combinations, space, probe.requirement_matrix) is not None
+    for i, c in enumerate(evidence):
+        if not c.enabled:
+            continue
+        if factored and k > DENSE_LIMIT and not _gives_factors(c.spec.factory):
+            problems.append(f"evidence[{i}] ({c.name}): scores all 2**{k} combinations; the "
+                            f"factored model takes such a source up to k = {DENSE_LIMIT}. "
+                            "Use sources that give factors over C(a), such as \"outcome\"")
+        if designed and getattr(c.spec.params, "needs_every_policy", False):
+            problems.append(
+                f"evidence[{i}] ({c.name}): scores every combination's pre-trained policy, "
+                f"and this bank is designed (pretrain.combinations = "
+                f"{pretrain.combinations!r} at k = {k}: policies for the persons that cover "
+                "each action's requirements, not all 2**k). Leave the source out, or set "
+                f"pretrain.combinations = \"all\" (k <= {MAX_EXACT_CAPABILITIES})")
+    if pretrain is not None and pretrain.combinations == "all" and k > MAX_EXACT_CAPABILITIES:
+        problems.append(f"pretrain.combinations = \"all\": 2**{k} policies at k = {k}; use "
+                        "\"designed\" (or \"auto\")")
+    if experiment is not None and not experiment.combinations:
+        if experiment.persons > space.n_combinations:
+            problems.append(f"experiment.persons = {experiment.persons}: only "
+                            f"{space.n_combinations} distinct persons at k = {k}")
+        elif not experiment.persons and space.n_combinations > EVERY_PERSON_LIMIT:
+            problems.append(f"experiment: every one of 2**{k} persons would run; set "
+                            "experiment.persons = N to sample N of them (or name them in "
+                            "experiment.combinations)")
+    return problems
+
+
+def _gives_factors(factory) -> bool:
+    from capframe.interfaces import EvidenceSource
+
+    method = getattr(factory, "log_likelihood_factors", None) if isinstance(factory, type) \
+        else None
+    return method is not None and method is not EvidenceSource.log_likelihood_factors

@@ -1,0 +1,93 @@
+"""The outcome source's tables per pattern of ``C(a)``, for a factored capability model.
+
+What follows action ``a`` depends only on the capabilities in ``C(a)`` (the task declares
+them, and the task kit checks it), so the predictive of every combination with the same
+pattern on ``C(a)`` is the same: one column per pattern, ``2**|C(a)|`` of them, instead of
+one per combination. The columns come from:
+
+* ``task``: the task's transition model of one simulated person per requirement set and
+  pattern (the capabilities outside the set present): ``sum_R 2**|R|`` models over the
+  distinct requirement sets ``R``, not ``2**k``;
+* ``counts``: the pre-training counts of every simulated person, each added to the column
+  of its pattern on ``C(a)`` (persons who differ only outside ``C(a)`` pool their counts;
+  ``pool_equal`` has nothing left to merge).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capframe.errors import ConfigError
+
+
+def _pattern(combination: int, scope: tuple[int, ...]) -> int:
+    return sum(1 << b for b, j in enumerate(scope) if combination >> j & 1)
+
+
+def _person(scope: tuple[int, ...], pattern: int, k: int) -> int:
+    """Everyone present, except the capabilities of ``scope`` that ``pattern`` lacks."""
+    c = (1 << k) - 1
+    for b, j in enumerate(scope):
+        if not pattern >> b & 1:
+            c &= ~(1 << j)
+    return c
+
+
+def pattern_table(source, context):
+    """``(OutcomeTable, scopes)``: the table whose column at ``(s, a)`` is a pattern of
+    ``scopes[a]`` (the capability indices of ``C(a)``, increasing)."""
+    from capframe_plugins.evidence.outcome import OutcomeTable, _simulated_person
+
+    task = context.task
+    if task is None or not getattr(task, "n_discrete_states", 0):
+        raise ConfigError("evidence 'outcome' needs a task with discrete state indices "
+                          "(n_discrete_states > 0)")
+    req = np.asarray(context.requirements, dtype=bool)
+    k = req.shape[1]
+    scopes = [tuple(np.flatnonzero(row).tolist()) for row in req]
+    width = 1 << max(len(s) for s in scopes)
+    kind, p = source._model_kind(context), source.params
+    key = ("outcome-patterns", kind, p.strength, p.reward, p.alpha, p.beta)
+    cache = getattr(context.bank, "cache", None) if context.bank is not None else None
+    if cache is not None and key in cache:
+        return cache[key], scopes
+    table = None
+    if kind == "task":
+        table = OutcomeTable(width, context.n_actions, "model")
+        for scope in sorted(set(scopes)):
+            actions = [a for a, s in enumerate(scopes) if s == scope]
+            for pattern in range(1 << len(scope)):
+                model = _simulated_person(context, _person(scope, pattern, k)
+                                          ).transition_model()
+                if model is None:
+                    if p.model == "auto":
+                        table = None
+                        break
+                    raise ConfigError(f"evidence 'outcome' with model = \"task\": "
+                                      f"{type(task).__name__}.transition_model() returned "
+                                      "None; use model = \"counts\" or \"auto\"")
+                table.add_model(model, pattern, p.strength, actions)
+            if table is None:
+                break
+    if table is None:
+        table = _from_counts(context, scopes, width, p.reward)
+    table.freeze()
+    if cache is not None:
+        cache[key] = table
+    return table, scopes
+
+
+def _from_counts(context, scopes, width: int, reward: bool):
+    from capframe_plugins.evidence.outcome import OutcomeTable
+
+    bank = context.bank
+    counts = getattr(bank, "outcomes", None) if bank is not None else None
+    if counts is None:
+        raise ConfigError("evidence 'outcome' with model = \"counts\" needs the pre-training "
+                          "counts of a policy bank; pre-train again, or use model = \"task\" "
+                          "with a task that declares transition_model()")
+    n_actions = context.n_actions
+    table = OutcomeTable(width, n_actions, "state-reward" if reward else "state")
+    for (c, s, a, s2, r, t), n in sorted(counts.counts.items()):
+        table.add(_pattern(c, scopes[a]), s * n_actions + a, table.key(s2, r, t), float(n))
+    return table

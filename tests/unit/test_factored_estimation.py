@@ -1,0 +1,182 @@
+"""Estimation at large k: outcome factors over C(a), the factored session, the designed
+bank, and what a config at large k is refused for."""
+
+import random
+
+import numpy as np
+import pytest
+
+import capframe
+from capframe.bank import PolicyBank, designed_combinations
+from capframe.config import config_from_mapping
+from capframe.errors import CheckpointError, ConfigError
+from capframe.factors import expand
+from capframe.interfaces import EvidenceSource
+from capframe.session import Session
+from capframe_plugins.evidence.outcome import OutcomeEvidence
+from capframe_plugins.models.factored import FactoredCapabilityModel
+from capframe_plugins.models.joint import JointCapabilityModel
+from capframe_plugins.tasks.errands import ErrandsParams
+
+
+def errands(k, c=None):
+    spec = capframe.get_registry().get("task", "errands")
+    return spec.factory(ErrandsParams(n_capabilities=k), capabilities=c)
+
+
+class Expanded(EvidenceSource):
+    """The factored outcome source's factors, expanded: what the exact joint gets."""
+
+    name = "expanded"
+    reads = frozenset({"outcomes", "exploratory"})
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def log_likelihood(self, batch):
+        return expand(self.inner.log_likelihood_factors(batch),
+                      self.inner.context.capability_space.k)
+
+
+def drive(task, sessions, steps, seed):
+    rng = random.Random(seed)
+    s = task.reset_index(seed=seed)
+    for _ in range(steps):
+        a = rng.randrange(task.action_space.n)
+        s2, r, te, tr = task.step_index(a)
+        for ses in sessions:
+            ses.observe(s, a, True, next_observation=s2, reward=float(r),
+                        terminated=bool(te), truncated=bool(tr))
+        s = task.reset_index() if te or tr else s2
+
+
+def test_outcome_factors_have_the_scope_of_each_action_and_the_factored_model_is_exact():
+    k = 5
+    task = errands(k, 0b10110)
+    space = task.capability_space
+    fm = FactoredCapabilityModel(space, 0.8, change_rate=1e-3)
+    factored = Session.from_task(task, fm, [OutcomeEvidence()], batch_length=5,
+                                 simulator=lambda c: errands(k, c))
+    source = factored.sources[0]
+    scopes = {tuple(np.flatnonzero(r).tolist()) for r in task.requirement_matrix}
+    assert source._scopes is not None and set(source._scopes) == scopes
+    # the joint, fed the same factors expanded, through a second (unshared) source
+    twin = OutcomeEvidence()
+    joint = Session(space, task.requirement_matrix,
+                    JointCapabilityModel(space, space.independent_log_prior(0.8),
+                                         change_rate=1e-3),
+                    [Expanded(twin)], batch_length=5)
+    twin.bind(factored.sources[0].context)
+    drive(task, [factored, joint], 400, seed=3)
+    assert factored.n_updates == joint.n_updates > 50
+    assert np.allclose(factored.marginals, joint.marginals, atol=1e-9)
+    assert fm.exact and fm.blocks == {}  # errands: every action needs one capability
+    assert ((factored.marginals > 0.5) == [bool(0b10110 >> j & 1) for j in range(k)]).all()
+
+
+def test_factored_outcome_agrees_with_the_per_combination_source():
+    k = 3
+    task = errands(k, 0b101)
+    space = task.capability_space
+    sim = lambda c: errands(k, c)  # noqa: E731
+    f = Session.from_task(task, FactoredCapabilityModel(space, 0.8), [OutcomeEvidence()],
+                          simulator=sim, batch_length=5)
+    j = Session.from_task(task, JointCapabilityModel(space, space.independent_log_prior(0.8)),
+                          [OutcomeEvidence()], simulator=sim, batch_length=5)
+    drive(task, [f, j], 150, seed=0)
+    # the same predictives but for the pooled prior over 2**|C(a)| rather than 2**k persons
+    assert np.abs(np.log(f.marginals) - np.log(j.marginals)).max() < 0.1 * k * 150
+
+
+def test_a_factored_session_at_k_24_refuses_a_dense_source():
+    task = errands(24)
+    space = task.capability_space
+
+    class Dense(EvidenceSource):
+        name = "dense"
+
+        def log_likelihood(self, batch):
+            return np.zeros(space.n_combinations)
+
+    with pytest.raises(ConfigError, match="score all 2\\*\\*24 combinations"):
+        Session.from_task(task, FactoredCapabilityModel(space, 0.8), [Dense()])
+
+
+def test_designed_combinations_cover_every_requirement_pattern():
+    req = errands(4).requirement_matrix
+    full = 0b1111
+    assert designed_combinations(req) == sorted({0, full} | {full & ~(1 << j)
+                                                             for j in range(4)})
+    pair = np.zeros((3, 4), dtype=bool)
+    pair[1, [0, 2]] = True
+    got = designed_combinations(pair)
+    for pattern in range(4):  # every pattern of capabilities 0 and 2 is some person's
+        assert any((c & 1) == (pattern & 1) and (c >> 2 & 1) == (pattern >> 1)
+                   for c in got)
+
+
+def test_a_designed_bank_advises_with_the_nearest_policy_and_round_trips(tmp_path):
+    from capframe_plugins.learners.tabular_q import TabularQ, TabularQParams
+
+    task = errands(3)
+    space = task.capability_space
+    combos = designed_combinations(task.requirement_matrix)
+    assert combos == [0, 0b011, 0b101, 0b110, 0b111]
+
+    def learner():
+        return TabularQ(task.n_discrete_states, task.action_space.n, TabularQParams())
+
+    policies = [learner() for _ in combos]
+    for i, p in enumerate(policies):
+        p.table[:] = i
+    bank = PolicyBank(space, task.action_names, policies, learner(), {}, None, combos)
+    assert bank.policy_of(0b111) is policies[combos.index(0b111)]
+    # 0b001 is one capability from 'none', from 0b011 and from 0b101: ties go to the one
+    # with fewer capabilities
+    assert bank.policy_of(0b001) is policies[combos.index(0)]
+    assert bank.policy_of(0b100) is policies[combos.index(0)]
+    with pytest.raises(ValueError, match="designed"):
+        bank.tabular
+    path = bank.save(tmp_path / "bank.npz")
+    back = PolicyBank.load(path, space, task.action_names, learner, combinations=combos)
+    assert back.combinations == combos
+    assert all(np.array_equal(a.table, b.table) for a, b in zip(back.policies, policies))
+    with pytest.raises(CheckpointError):
+        PolicyBank.load(path, space, task.action_names, learner, combinations=combos[:-1])
+
+
+def config(k, **over):
+    data = {"experiment": {"trials": 1, "episodes": 5, "agents": ["rlc"], "persons": 4},
+            "task": {"name": "errands", "n_capabilities": k},
+            "capability_model": {"name": "factored"},
+            "evidence": [{"name": "outcome"}]}
+    for key, value in over.items():
+        data[key] = value
+    return data
+
+
+def test_a_large_k_config_is_refused_for_what_it_cannot_hold():
+    with pytest.raises(ConfigError) as exc:
+        config_from_mapping(config(24, capability_model={"name": "joint"}))
+    text = str(exc.value)
+    assert "2**24 = 16,777,216" in text and "GiB" in text and "factored" in text
+    with pytest.raises(ConfigError, match="every combination's pre-trained policy"):
+        config_from_mapping(config(24, evidence=[{"name": "outcome"}, {"name": "policy"}]))
+    with pytest.raises(ConfigError, match="every one of 2\\*\\*24 persons"):
+        config_from_mapping(config(24, experiment={"trials": 1, "agents": ["rlc"]}))
+    with pytest.raises(ConfigError, match="only 8 distinct persons"):
+        config_from_mapping(config(3, experiment={"persons": 9}))
+    with pytest.raises(ConfigError, match="2\\*\\*24 policies"):
+        config_from_mapping(config(24, pretrain={"combinations": "all"}))
+    assert config_from_mapping(config(24)).capability_model.name == "factored"
+
+
+def test_sampled_persons_are_distinct_seeded_and_cover_both_values():
+    from capframe.seeding import sampled_persons
+
+    got = sampled_persons(24, 16, seed=0)
+    assert got == sampled_persons(24, 16, seed=0) != sampled_persons(24, 16, seed=1)
+    assert len(set(got)) == 16 and all(0 <= c < 1 << 24 for c in got)
+    bits = np.array([[c >> j & 1 for j in range(24)] for c in got])
+    assert 0.3 < bits.mean() < 0.7
+    assert sampled_persons(3, 8, seed=0) == list(range(8))
