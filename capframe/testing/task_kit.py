@@ -9,6 +9,7 @@ import numpy as np
 from capframe.interfaces import Task
 from capframe.testing.report import Kit, check_pickles, no_global_random, require
 from capframe.lockstep.compiled import available as compiled_available
+from capframe.testing.requirements_kit import check_requirements
 from capframe.testing.vector_kit import check_compiled_path, check_vector_path
 
 
@@ -22,19 +23,26 @@ def _in_range(env, s, after: str) -> None:
                else ""))
 
 
+EXHAUSTIVE_COMBINATIONS = 64
+"""Up to this many combinations (k <= 6) the kit checks every person; beyond, a seeded
+sample (:func:`kit_combinations`)."""
+
+
 def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
-    """Check a registered task: gymnasium's env checker, equal spaces for every combination,
-    seeded determinism without the global random generators, a picklable factory, params
-    and task (a pickle round trip keeps behaviour), the fast path agreeing with ``step``
-    and staying in ``range(n_discrete_states)``, that each declared capability changes the
-    dynamics or the rewards, and a long random run that stays finite. Every check runs;
+    """Check a registered task: gymnasium's env checker, equal spaces for every combination
+    (a seeded sample of them beyond :data:`EXHAUSTIVE_COMBINATIONS`), seeded determinism
+    without the global random generators, a picklable factory, params and task (a pickle
+    round trip keeps behaviour), the fast path agreeing with ``step`` and staying in
+    ``range(n_discrete_states)``, that each declared capability changes the dynamics or the
+    rewards, for a task declaring ``has_factored_outcomes`` that each action's outcome
+    depends only on ``C(a)``, and a long random run that stays finite. Every check runs;
     returns the names of the checks, or raises :class:`ConformanceError` with all of them,
     passed and failed."""
     kit = Kit(spec)
     built: dict = {}
     kit.prerequisite("the factory builds the task for every combination",
-                     lambda: built.update(_build(spec)))
-    probe, envs = built["probe"], built["envs"]
+                     lambda: built.update(_build(spec, seed)))
+    probe, envs, combos = built["probe"], built["envs"], built["combinations"]
     env = envs[-1]
     a_rng = np.random.default_rng(seed)  # one stream: the fast-path run, then the long run
     checks = [
@@ -43,7 +51,8 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
         ("one name and one requirement set per action",
          lambda: require(len(probe.action_names) == probe.action_space.n,
                          "one name per action")),
-        ("the same seed gives the same rollout", lambda: _determinism(spec, envs, seed)),
+        ("the same seed gives the same rollout",
+         lambda: _determinism(spec, combos, envs, seed)),
         ("factory, params and task pickle; a round trip keeps behaviour",
          lambda: _round_trip(spec, env, seed)),
         ("discretize(observation) agrees with the fast path",
@@ -53,7 +62,10 @@ def check_task(spec, n_steps: int = 2000, seed: int = 0) -> list[str]:
     ]
     if getattr(probe, "has_cues", False) or type(probe).cues is not Task.cues:
         checks.append(("cues: declared, finite or NaN, and asking for them changes no rollout",
-                       lambda: _check_cues(spec, probe.capability_space, seed)))
+                       lambda: _check_cues(spec, combos, seed)))
+    if getattr(probe, "has_factored_outcomes", False):
+        checks.append(("each action's outcome depends only on the capabilities it requires",
+                       lambda: check_requirements(spec, seed=seed)))
     if probe.vector_steps([0]) is not None or compiled_available(probe):
         checks.append(("the lock-step paths agree with step_index",
                        lambda: _lock_step_paths(spec, probe, seed)))
@@ -72,11 +84,28 @@ def _lock_step_paths(spec, probe, seed: int) -> None:
         check_compiled_path(spec, seed=seed)
 
 
-def _build(spec) -> dict:
+def kit_combinations(space, seed: int = 0) -> list[int]:
+    """The persons the kit builds one by one: every combination up to
+    :data:`EXHAUSTIVE_COMBINATIONS`; beyond, none, all, each capability alone, each one
+    missing from all, and as many again (at least :data:`EXHAUSTIVE_COMBINATIONS` in all)
+    drawn with a generator seeded by ``seed``."""
+    n, k = space.n_combinations, space.k
+    if n <= EXHAUSTIVE_COMBINATIONS:
+        return list(range(n))
+    full = n - 1
+    picks = {0, full} | {1 << j for j in range(k)} | {full ^ (1 << j) for j in range(k)}
+    rng = np.random.default_rng(seed)
+    target = max(2 * len(picks), EXHAUSTIVE_COMBINATIONS)
+    while len(picks) < target:
+        picks.add(int(rng.integers(n)))
+    return sorted(picks)
+
+
+def _build(spec, seed: int = 0) -> dict:
     probe = spec.factory(spec.params())
-    return {"probe": probe,
-            "envs": [spec.factory(spec.params(), capabilities=c)
-                     for c in range(probe.capability_space.n_combinations)]}
+    combos = kit_combinations(probe.capability_space, seed)
+    return {"probe": probe, "combinations": combos,
+            "envs": [spec.factory(spec.params(), capabilities=c) for c in combos]}
 
 
 def _env_checker(envs) -> None:
@@ -105,10 +134,10 @@ def _rollout(env, seed: int) -> list:
     return out
 
 
-def _determinism(spec, envs, seed: int) -> None:
+def _determinism(spec, combos, envs, seed: int) -> None:
     with no_global_random(f"task {spec.name!r}",
                           "the task's own generator, self._rng (see Task._begin_episode)"):
-        for c, e in enumerate(envs):
+        for c, e in zip(combos, envs):
             f = spec.factory(spec.params(), capabilities=c)
             require(_rollout(e, seed) == _rollout(f, seed),
                     f"combination {c}: same seed, other rollout")
@@ -163,27 +192,35 @@ def _each_capability_matters(spec, space, seed: int) -> None:
     for j, cap in enumerate(space.names):
         with_cap = spec.factory(spec.params(), capabilities=full)
         without = spec.factory(spec.params(), capabilities=full & ~(1 << j))
-        require(_differs(with_cap, without, seed),
+        same = _same_rollouts(with_cap, without, seed)
+        require(same is None,
                 f"capability {cap!r} changes neither the dynamics nor the rewards in "
-                "20 seeded random rollouts: it cannot be estimated")
+                f"{same and same[0]} seeded random rollouts ({same and same[1]} steps): it "
+                "cannot be estimated")
 
 
-def _differs(with_cap, without, seed: int) -> bool:
-    for trial in range(20):
+def _same_rollouts(with_cap, without, seed: int) -> tuple[int, int] | None:
+    """None at the first difference; ``(rollouts, steps)`` if there is none: at least 20
+    rollouts of up to 100 steps and ``max(2000, 20 * n_actions**2)`` steps in all (with
+    many actions, the one that shows a capability is rarely drawn)."""
+    budget, steps, trial = max(2000, 20 * with_cap.action_space.n ** 2), 0, 0
+    while trial < 20 or steps < budget:
         act_rng = np.random.default_rng(seed + trial)
         if with_cap.reset_index(seed=seed + trial) != without.reset_index(seed=seed + trial):
-            return True
+            return None
+        trial += 1
         for _ in range(100):
             act = int(act_rng.integers(with_cap.action_space.n))
             x, y = with_cap.step_index(act), without.step_index(act)
+            steps += 1
             if x != y:
-                return True
+                return None
             if x[2] or x[3]:
                 break
-    return False
+    return trial, steps
 
 
-def _check_cues(spec, space, seed: int) -> None:
+def _check_cues(spec, combos, seed: int) -> None:
     """A task with cues: ``has_cues`` set, numeric cues (NaN for unseen), and the same seeded
     rollout whether or not ``cues()`` is called after every step (a cue must not draw from
     the task's generator)."""
@@ -191,7 +228,7 @@ def _check_cues(spec, space, seed: int) -> None:
     require(getattr(probe, "has_cues", False),
             f"{type(probe).__name__} overrides cues() but has_cues is False; set "
             "has_cues = True so cue-reading evidence sources accept the task")
-    for c in range(space.n_combinations):
+    for c in combos:
         watched = spec.factory(spec.params(), capabilities=c)
         plain = spec.factory(spec.params(), capabilities=c)
         rng = np.random.default_rng(seed + c)

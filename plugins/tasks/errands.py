@@ -1,4 +1,4 @@
-"""The ``errands`` task family: k capabilities, k a parameter (``n_capabilities``, 1 to 16).
+"""The ``errands`` task family: k capabilities, k a parameter (``n_capabilities``, 1 to 24).
 
 A robot runs ``errands`` errands in a row for a person. Each errand is of one of k kinds,
 drawn uniformly at each errand; kind j is one the person can help with if they have
@@ -12,7 +12,8 @@ capability j (walk fast to a meeting, take the stairs, lift a box, read a label,
   otherwise it stays to do. Asking for help of another kind than the errand's achieves
   nothing: ``help_reward``, the errand stays).
 * So an action's outcome depends only on the capabilities it requires (``C(a)``), the
-  structure a factored capability model can use.
+  structure a factored capability model can use; the task declares it
+  (``has_factored_outcomes``) and the task kit checks it.
 * State: (errand number, kind of the current errand) -> ``number * k + kind``; all errands
   done ends the episode (``done_reward`` for the last one's step); ``max_steps`` truncates.
 * The MDP is known: :meth:`transition_model`.
@@ -32,7 +33,8 @@ from capframe.validators import at_least_one, unit_interval
 
 CAPABILITIES = ("walk_fast", "stairs", "lift", "reach_high", "grip", "colour", "hearing",
                 "reading", "sight", "balance", "bend", "carry", "twist", "speech", "memory",
-                "night_sight")
+                "night_sight", "kneel", "push", "pull", "fine_motor", "endurance", "smell",
+                "touch", "speed_reading")
 """The capability of each errand kind, in order; a task with k = ``n_capabilities`` uses the
 first k."""
 
@@ -49,7 +51,7 @@ class ErrandsParams:
     """Parameters of the errands task."""
 
     n_capabilities: int = attrs.field(default=4, validator=_k)
-    """k: the capabilities (and errand kinds), 1 to 16."""
+    """k: the capabilities (and errand kinds), 1 to 24 (the first k of ``CAPABILITIES``)."""
     errands: int = attrs.field(default=6, validator=at_least_one)
     """Errands per episode."""
     success_p: float = attrs.field(default=0.9, validator=unit_interval)
@@ -66,6 +68,9 @@ class ErrandsParams:
 
 class ErrandsTask(Task):
     """Errands with a person who may help; see the module docstring."""
+
+    has_factored_outcomes = True
+    """Each action's outcome depends only on ``C(a)`` (the task kit checks it)."""
 
     def __init__(self, capabilities=None, params: ErrandsParams | None = None):
         self.params = p = params or ErrandsParams()
@@ -134,21 +139,21 @@ class ErrandsTask(Task):
 
         if self.random_capabilities:
             return None
-        p, n = self.params, self.n_discrete_states
-        probs = np.zeros((n, len(self.action_names), n))
-        rewards = np.zeros((n, len(self.action_names)))
-        for s in range(n - 1):
-            number, kind = divmod(s, p.n_capabilities)
-            nxt = [(number + 1) * p.n_capabilities + j for j in range(p.n_capabilities)] if number + 1 < p.errands \
-                else []
-            for a in range(len(self.action_names)):
-                ok = 1.0 if a == 0 else (p.success_p if a - 1 == kind and
-                                         self.combination >> kind & 1 else 0.0)
-                for t in nxt:
-                    probs[s, a, t] += ok / p.n_capabilities
-                probs[s, a, s] += 1.0 - ok
-                rewards[s, a] = (p.self_reward if a == 0 else p.help_reward) + \
-                    (ok * p.done_reward if not nxt else 0.0)
+        p, n, k = self.params, self.n_discrete_states, self.params.n_capabilities
+        s = np.arange(n - 1)
+        number, kind = np.divmod(s, k)
+        ok = np.zeros((n - 1, k + 1))  # the probability that the step finishes the errand
+        ok[:, 0] = 1.0
+        ok[s, 1 + kind] = p.success_p * (self.combination >> kind & 1)
+        probs = np.zeros((n, k + 1, n))
+        probs[s[:, None], np.arange(k + 1), s[:, None]] = 1.0 - ok
+        more = number + 1 < p.errands  # the next errand, of each kind with 1 / k
+        nxt = (number[more] + 1)[:, None] * k + np.arange(k)
+        probs[s[more][:, None, None], np.arange(k + 1)[:, None], nxt[:, None, :]] = \
+            ok[more][:, :, None] / k
+        rewards = np.zeros((n, k + 1))
+        rewards[s] = np.where(np.arange(k + 1) == 0, p.self_reward, p.help_reward)
+        rewards[s[~more]] += ok[~more] * p.done_reward
         return TabularModel(probs, rewards, note="the time limit (max_steps) is left out")
 
 
@@ -159,7 +164,7 @@ def _factory(params: ErrandsParams, capabilities=None) -> ErrandsTask:
 SPEC = ComponentSpec(
     name="errands", kind="task", factory=_factory, params=ErrandsParams,
     gym_id="capframe/Errands-v0",
-    description="k capabilities as a parameter (1-16): errands a person may help with, "
+    description="k capabilities as a parameter (1-24): errands a person may help with, "
                 "each action needing one capability")
 """The component, with its gymnasium id (declared here only)."""
 register_gym_id(SPEC)
