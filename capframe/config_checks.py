@@ -59,6 +59,11 @@ def scale_problems(task, model, evidence, experiment, pretrain) -> list[str]:
     factored = model is not None and getattr(model.params, "factored", False)
     designed = pretrain is not None and \
         bank_combinations(pretrain.combinations, space, probe.requirement_matrix) is not None
+    if factored and k > DENSE_LIMIT and not getattr(probe, "has_factored_outcomes", False):
+        problems.append(f"task {task.name!r} does not declare has_factored_outcomes, so what "
+                        f"follows an action may depend on all {k} capabilities and no "
+                        "evidence factors over C(a) alone; the factored model needs that at "
+                        f"k > {DENSE_LIMIT} (docs/plugins.md: the task kit checks it)")
     for i, c in enumerate(evidence):
         if not c.enabled:
             continue

@@ -64,6 +64,13 @@ class Task(gym.Env, abc.ABC):
     n_discrete_states: int = 0
     has_action_validity: ClassVar[bool] = False
     has_cues: ClassVar[bool] = False
+    has_factored_outcomes: ClassVar[bool] = False
+    """True when what follows action ``a`` (next state, reward, end) depends only on the
+    capabilities in ``C(a)``: persons who differ only outside ``C(a)`` fare alike with
+    ``a`` (the task kit checks it). Outcome evidence then keeps one predictive per pattern
+    of ``C(a)``, which the factored capability model needs at large k. False (the default,
+    and the paper's tasks: a slow person lags on every move, whatever the move requires):
+    the outcome may depend on every capability."""
 
     def __init__(self, capabilities: Any = None):
         _check_declarations(self)

@@ -101,6 +101,14 @@ class OutcomeEvidenceParams:
     a capability that no outcome depends on stays at its prior instead of drifting with
     that noise (off by default: docs/estimator.md measures it)."""
 
+    tables: str = attrs.field(default="auto", validator=one_of(("auto", "combination",
+                                                                "pattern")))
+    """``combination``: a predictive per combination (``2**k`` columns per ``(s, a)``);
+    ``pattern``: one per pattern of ``C(a)`` (``2**|C(a)|``; combinations that agree on
+    ``C(a)`` predict alike, as the declared ``C(a)`` says they act alike), expanded to
+    ``2**k`` for a dense model; ``auto``: ``pattern`` under a factored capability model,
+    else ``combination``."""
+
     def config_problems(self, task) -> list[str]:
         """What this configuration needs of ``task`` and it lacks (checked before anything
         runs)."""
@@ -265,7 +273,8 @@ class OutcomeEvidence(EvidenceSource):
     def bind(self, context) -> None:
         super().bind(context)
         self._scopes = None
-        if getattr(context, "factored", False):
+        tables = self.params.tables
+        if tables == "pattern" or (tables == "auto" and getattr(context, "factored", False)):
             from capframe_plugins.evidence.outcome_factored import pattern_table
 
             self.table, self._scopes = pattern_table(self, context)
@@ -430,11 +439,11 @@ class OutcomeEvidence(EvidenceSource):
 
     def log_likelihood_factors(self, batch: EvidenceBatch) -> list:
         """One factor per requirement set ``C(a)`` met in the batch, over its patterns
-        (a step of an action that requires nothing is the same for every person). Needs
-        a session whose model is factored (the tables are per pattern)."""
-        if self._scopes is None:
-            raise ConfigError("evidence 'outcome' gives factors only when bound with "
-                              "context.factored (a factored capability model)")
+        (a step of an action that requires nothing is the same for every person); with
+        ``tables = "combination"``, the dense vector as one factor."""
+        if self._scopes is None:  # tables per combination: one factor over every capability
+            k = self.context.capability_space.k
+            return [(tuple(range(k)), self.log_likelihood(batch))]
         keep, alpha = 1.0 - self.params.lapse, self.params.alpha
         scopes = self._scopes
         out: dict[tuple, list[float]] = {}

@@ -1,7 +1,7 @@
 """The outcome source's tables per pattern of ``C(a)``, for a factored capability model.
 
-What follows action ``a`` depends only on the capabilities in ``C(a)`` (the task declares
-them, and the task kit checks it), so the predictive of every combination with the same
+In a task that declares ``has_factored_outcomes``, what follows action ``a`` depends only
+on the capabilities in ``C(a)`` (the task kit checks it), so the predictive of every combination with the same
 pattern on ``C(a)`` is the same: one column per pattern, ``2**|C(a)|`` of them, instead of
 one per combination. The columns come from:
 
@@ -11,6 +11,10 @@ one per combination. The columns come from:
 * ``counts``: the pre-training counts of every simulated person, each added to the column
   of its pattern on ``C(a)`` (persons who differ only outside ``C(a)`` pool their counts;
   ``pool_equal`` has nothing left to merge).
+
+A task that does not declare it (the paper's three: a slow person lags on every move) gets
+one table over every capability per action: the combination tables again, and under the
+factored model one exact block of all ``k`` (``k <= max_block``).
 """
 
 from __future__ import annotations
@@ -33,6 +37,15 @@ def _person(scope: tuple[int, ...], pattern: int, k: int) -> int:
     return c
 
 
+def outcome_scopes(task, requirements) -> list[tuple[int, ...]]:
+    """Per action, the capabilities its outcome may depend on: ``C(a)`` for a task that
+    declares ``has_factored_outcomes``, else every capability."""
+    req = np.asarray(requirements, dtype=bool)
+    if getattr(task, "has_factored_outcomes", False):
+        return [tuple(np.flatnonzero(row).tolist()) for row in req]
+    return [tuple(range(req.shape[1]))] * len(req)
+
+
 def pattern_table(source, context):
     """``(OutcomeTable, scopes)``: the table whose column at ``(s, a)`` is a pattern of
     ``scopes[a]`` (the capability indices of ``C(a)``, increasing)."""
@@ -44,7 +57,7 @@ def pattern_table(source, context):
                           "(n_discrete_states > 0)")
     req = np.asarray(context.requirements, dtype=bool)
     k = req.shape[1]
-    scopes = [tuple(np.flatnonzero(row).tolist()) for row in req]
+    scopes = outcome_scopes(task, req)
     width = 1 << max(len(s) for s in scopes)
     kind, p = source._model_kind(context), source.params
     key = ("outcome-patterns", kind, p.strength, p.reward, p.alpha, p.beta)

@@ -88,6 +88,22 @@ def test_factored_outcome_agrees_with_the_per_combination_source():
     assert np.abs(np.log(f.marginals) - np.log(j.marginals)).max() < 0.1 * k * 150
 
 
+def test_a_task_without_factored_outcomes_gets_one_exact_block_equal_to_the_joint():
+    spec = capframe.get_registry().get("task", "navigation")
+    task = spec.factory(spec.params(), capabilities=0b01)
+    assert not task.has_factored_outcomes
+    space = task.capability_space
+    sim = lambda c: spec.factory(spec.params(), capabilities=c)  # noqa: E731
+    fm = FactoredCapabilityModel(space, 0.8)
+    f = Session.from_task(task, fm, [OutcomeEvidence()], simulator=sim, batch_length=10)
+    j = Session.from_task(task, JointCapabilityModel(space, space.independent_log_prior(0.8)),
+                          [OutcomeEvidence()], simulator=sim, batch_length=10)
+    assert f.sources[0]._scopes == [tuple(range(space.k))] * task.action_space.n
+    drive(task, [f, j], 300, seed=2)
+    assert j.n_updates > 10 and np.allclose(f.marginals, j.marginals, atol=1e-9)
+    assert fm.exact and len(fm.blocks) == 1
+
+
 def test_a_factored_session_at_k_24_refuses_a_dense_source():
     task = errands(24)
     space = task.capability_space

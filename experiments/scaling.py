@@ -1,0 +1,130 @@
+"""Estimation at k = 4 to 24 capabilities on the ``errands`` task family (docs/scaling.md).
+
+For each k: the factored capability model with outcome evidence per pattern of ``C(a)``,
+a designed bank (``k + 2`` policies), ``--persons`` sampled persons x ``--trials`` trials;
+up to ``--exact-up-to`` also the exact joint, on the same bank, fed the same likelihood
+terms expanded to ``2**k`` (outcome ``tables = "pattern"``), so the difference between the
+two is the factored model's approximation alone. Each run is a ``capframe run`` in its own
+process: its wall time and the peak resident memory of its largest process (``wait4``'s
+``ru_maxrss``, which covers the workers it waited for) are measured from outside.
+
+Writes ``OUT/k{K}-{model}/`` (ordinary run folders), ``OUT/scaling.json``, and prints the
+Markdown table of docs/scaling.md.
+
+Run: ``python experiments/scaling.py --out runs/scaling`` (the full table: 16 persons x 30
+trials, k = 4, 8, 12, 16, 24; about 40 min on 2 cores); ``--ks 4 8 --persons 4 --trials 2
+--episodes 200`` for a small one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def config_text(k: int, model: str, args) -> str:
+    agents = ", ".join(f'"{a}"' for a in args.agents)
+    evidence = 'name = "outcome"' + ('\ntables = "pattern"' if model == "joint" else "")
+    return f"""# experiments/scaling.py: k = {k}, the {model} model
+seed = {args.seed}
+
+[experiment]
+trials = {args.trials}
+episodes = {args.episodes}
+agents = [{agents}]
+early_episodes = 50
+persons = {args.persons}
+workers = {args.workers}
+
+[task]
+name = "errands"
+n_capabilities = {k}
+
+[pretrain]
+episodes = {args.pretrain_episodes}
+combinations = "designed"
+
+[capability_model]
+name = "{model}"
+
+[[evidence]]
+{evidence}
+"""
+
+
+def run_one(k: int, model: str, args, bank: Path | None) -> dict:
+    out = Path(args.out) / f"k{k}-{model}"
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = out.parent / f"k{k}-{model}.toml"
+    cfg.write_text(config_text(k, model, args))
+    cmd = [sys.executable, "-m", "capframe", "run", str(cfg), "--out", str(out), "--quiet",
+           "--no-plots"]
+    if bank is not None:
+        cmd += ["--bank", str(bank)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    err = proc.stderr.read().decode()
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"k = {k}, {model}: capframe run failed:\n{err[-2000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    row = {"k": k, "model": model, "wall_s": round(wall, 1),
+           "peak_rss_mib": round(usage.ru_maxrss / 1024, 1),
+           "pretrain_s": summary["wall_time_s"].get("pretrain"),
+           "online_s": summary["wall_time_s"].get("online"), "agents": {}}
+    for agent, a in summary["agents"].items():
+        est = a.get("estimates")
+        if est:
+            row["agents"][agent] = {
+                "runs": a["runs"], "present": est["final_correct_present"],
+                "absent": est["final_correct_absent"],
+                "all": est["runs_all_right_at_end"], "early": a["early_mean"]}
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| k | model | agent | runs | present right | absent right | every capability "
+             "right | wall s (pre-train / online) | peak RSS MiB |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for agent, a in r["agents"].items():
+            lines.append(f"| {r['k']} | {r['model']} | {agent} | {a['runs']} | "
+                         f"{a['present']:.3f} | {a['absent']:.3f} | {a['all']:.3f} | "
+                         f"{r['wall_s']} ({r['pretrain_s']} / {r['online_s']}) | "
+                         f"{r['peak_rss_mib']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ks", type=int, nargs="+", default=[4, 8, 12, 16, 24])
+    ap.add_argument("--exact-up-to", type=int, default=12)
+    ap.add_argument("--persons", type=int, default=16)
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--episodes", type=int, default=600)
+    ap.add_argument("--pretrain-episodes", type=int, default=1500)
+    ap.add_argument("--agents", nargs="+", default=["rlc", "rlc-kexp"])
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/scaling")
+    args = ap.parse_args(argv)
+    rows = []
+    for k in args.ks:
+        rows.append(run_one(k, "factored", args, None))
+        if k <= args.exact_up_to:
+            bank = Path(args.out) / f"k{k}-factored" / "bank.npz"
+            rows.append(run_one(k, "joint", args, bank))
+        print(table(rows[-2 if k <= args.exact_up_to else -1:]).split("\n", 2)[-1],
+              flush=True)
+    Path(args.out, "scaling.json").write_text(json.dumps(rows, indent=2))
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
