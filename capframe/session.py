@@ -374,7 +374,7 @@ class Session:
         before = self._marginals if self.record_contributions else None
         snapshot = copy.deepcopy(self.model) if self.record_contributions else None
         names = "+".join(getattr(s, "name", "?") for s in self.sources)
-        self.add_factors(factors, names)
+        self.add_factors(factors, names, checked=True)
         if self.record_contributions:
             for src, got in parts:
                 alone = copy.deepcopy(snapshot)
@@ -384,11 +384,13 @@ class Session:
                     "L": got, "before": before, "alone": alone.marginals,
                     "after": self._marginals})
 
-    def add_factors(self, factors, source: str = "external") -> None:
-        """Add evidence as factors ``(scope, table)`` (:mod:`capframe.factors`), checked,
-        immediately: multiplied into a factored model as they are, expanded into
-        ``2**k`` numbers for a dense one."""
-        factors = check_factors(factors, self.space.k, source, self.n_evidence)
+    def add_factors(self, factors, source: str = "external", *, checked: bool = False
+                    ) -> None:
+        """Add evidence as factors ``(scope, table)`` (:mod:`capframe.factors`), checked
+        (unless ``checked``: they were), immediately: multiplied into a factored model as
+        they are, expanded into ``2**k`` numbers for a dense one."""
+        if not checked:
+            factors = check_factors(factors, self.space.k, source, self.n_evidence)
         try:
             if self.factored:
                 self.model.update_factors(factors)

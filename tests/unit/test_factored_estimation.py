@@ -196,3 +196,28 @@ def test_sampled_persons_are_distinct_seeded_and_cover_both_values():
     bits = np.array([[c >> j & 1 for j in range(24)] for c in got])
     assert 0.3 < bits.mean() < 0.7
     assert sampled_persons(3, 8, seed=0) == list(range(8))
+
+
+def test_add_factors_checks_and_keeps_the_belief_and_contributions_are_recorded():
+    from capframe.errors import EvidenceError
+
+    k = 4
+    task = errands(k, 0b0101)
+    space = task.capability_space
+    session = Session.from_task(task, FactoredCapabilityModel(space, 0.8),
+                                [OutcomeEvidence()], batch_length=5,
+                                simulator=lambda c: errands(k, c), record_contributions=True)
+    before = session.marginals
+    for bad, match in (([((0, 0), np.zeros(4))], "increasing"),
+                       ([((1,), np.array([0.0, np.inf]))], "NaN or \\+inf"),
+                       ([((9,), np.zeros(2))], "0..3")):
+        with pytest.raises(EvidenceError, match=match):
+            session.add_factors(bad, "detector")
+        assert np.array_equal(session.marginals, before)
+    session.add_factors([((2,), np.array([0.0, -3.0]))], "detector")
+    assert session.marginals[2] < before[2] and session.n_updates == 1
+    drive(task, [session], 60, seed=1)
+    rows = session.contributions
+    assert rows and all(r["source"] == "outcome" for r in rows)
+    # one source: its term alone is the whole update
+    assert all(np.allclose(r["alone"], r["after"], atol=1e-12) for r in rows)
