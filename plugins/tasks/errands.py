@@ -1,21 +1,26 @@
 """The ``errands`` task family: k capabilities, k a parameter (``n_capabilities``, 1 to 24).
 
-A robot runs ``errands`` errands in a row for a person. Each errand is of one of k kinds,
-drawn uniformly at each errand; kind j is one the person can help with if they have
-capability j (walk fast to a meeting, take the stairs, lift a box, read a label, ...).
+A robot runs ``errands`` errands in a row for a person. Each errand is of one of k + m
+kinds (m = ``pair_kinds``, 0 by default), drawn uniformly at each errand; kind j < k is one
+the person can help with if they have capability j (walk fast to a meeting, take the
+stairs, lift a box, read a label, ...); pair kind k + i (i < m) needs two capabilities, i
+and (i + 1) % k, so the pair kinds chain neighbouring capabilities.
 
 * Capabilities: the first k of :data:`CAPABILITIES`, in that order.
 * Actions: ``do_it_myself`` (needs nothing: the robot does the errand alone, slowly:
-  ``self_reward`` and the errand is done) and ``ask_<capability>`` for each capability
+  ``self_reward`` and the errand is done), ``ask_<capability>`` for each capability
   (needs that capability: the person helps with an errand of that kind: ``help_reward``;
   a person who has the capability succeeds with ``success_p`` and the errand is done,
-  otherwise it stays to do. Asking for help of another kind than the errand's achieves
-  nothing: ``help_reward``, the errand stays).
+  otherwise it stays to do), then ``ask_<cap_i>_and_<cap_(i+1)%k>`` for each pair kind i
+  (needs both: the same with a person who has both). Asking for help of another kind than
+  the errand's achieves nothing: ``help_reward``, the errand stays.
 * So an action's outcome depends only on the capabilities it requires (``C(a)``), the
   structure a factored capability model can use; the task declares it
-  (``has_factored_outcomes``) and the task kit checks it.
-* State: (errand number, kind of the current errand) -> ``number * k + kind``; all errands
-  done ends the episode (``done_reward`` for the last one's step); ``max_steps`` truncates.
+  (``has_factored_outcomes``) and the task kit checks it. A pair action's outcome couples
+  its two capabilities (the evidence is about both at once).
+* State: (errand number, kind of the current errand) -> ``number * (k + m) + kind``; all
+  errands done ends the episode (``done_reward`` for the last one's step); ``max_steps``
+  truncates. With m = 0 the task is exactly the one without pair kinds.
 * The MDP is known: :meth:`transition_model`.
 """
 
@@ -46,6 +51,16 @@ def _k(instance, attribute, value):
                          f"capabilities: {', '.join(CAPABILITIES)}), got {value!r}")
 
 
+def _pairs(instance, attribute, value):
+    k = instance.n_capabilities
+    top = k if k >= 2 else 0
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= top:
+        why = ("a pair kind needs two capabilities" if k < 2 else
+               f"pair kind i needs capabilities i and (i + 1) % {k}")
+        raise ValueError(f"pair_kinds must be an integer in 0..{top} for n_capabilities = "
+                         f"{k} ({why}), got {value!r}")
+
+
 @attrs.frozen
 class ErrandsParams:
     """Parameters of the errands task."""
@@ -64,6 +79,9 @@ class ErrandsParams:
     """Added at the step that finishes the last errand."""
     max_steps: int = attrs.field(default=30, validator=at_least_one)
     """Time limit per episode."""
+    pair_kinds: int = attrs.field(default=0, validator=_pairs)
+    """m: errand kinds needing two capabilities, 0 to k (0 when k = 1); pair kind i needs
+    capabilities i and (i + 1) % k and has its own action. 0: no pair kinds."""
 
 
 class ErrandsTask(Task):
@@ -74,25 +92,34 @@ class ErrandsTask(Task):
 
     def __init__(self, capabilities=None, params: ErrandsParams | None = None):
         self.params = p = params or ErrandsParams()
-        # the declarations depend on k, so they are the instance's (the class has none)
-        self.capability_names = CAPABILITIES[:p.n_capabilities]
-        self.action_names = ("do_it_myself",) + tuple(f"ask_{c}" for c in
-                                                      self.capability_names)
-        self.action_requirements = ((),) + tuple((c,) for c in self.capability_names)
-        self.n_discrete_states = p.errands * p.n_capabilities + 1
+        k, m = p.n_capabilities, p.pair_kinds
+        # the declarations depend on k and m, so they are the instance's (the class has none)
+        self.capability_names = names = CAPABILITIES[:k]
+        pairs = [(i, (i + 1) % k) for i in range(m)]
+        self.n_kinds = k + m
+        """Errand kinds: k single ones, then the m pair kinds."""
+        self.action_names = ("do_it_myself",) + tuple(f"ask_{c}" for c in names) + \
+            tuple(f"ask_{names[i]}_and_{names[j]}" for i, j in pairs)
+        self.action_requirements = ((),) + tuple((c,) for c in names) + \
+            tuple((names[i], names[j]) for i, j in pairs)
+        # action a serves errand kind a - 1 (do_it_myself: every kind) and needs the
+        # capabilities of the mask
+        self._masks = (0,) + tuple(1 << j for j in range(k)) + \
+            tuple(1 << i | 1 << j for i, j in pairs)
+        self.n_discrete_states = p.errands * self.n_kinds + 1
         super().__init__(capabilities)
-        self.observation_space = gym.spaces.MultiDiscrete([p.errands + 1, p.n_capabilities])
+        self.observation_space = gym.spaces.MultiDiscrete([p.errands + 1, self.n_kinds])
         self.number, self.kind, self.t = 0, 0, 0
 
     def _state(self) -> int:
         if self.number >= self.params.errands:
-            return self.params.errands * self.params.n_capabilities
-        return self.number * self.params.n_capabilities + self.kind
+            return self.params.errands * self.n_kinds
+        return self.number * self.n_kinds + self.kind
 
     def reset_index(self, *, seed=None):
         rng = self._begin_episode(seed)
         self.number, self.t = 0, 0
-        self.kind = rng.randrange(self.params.n_capabilities)
+        self.kind = rng.randrange(self.n_kinds)
         return self._state()
 
     def step_index(self, action):
@@ -101,13 +128,13 @@ class ErrandsTask(Task):
         if action == 0:
             reward, done = p.self_reward, True
         else:
-            reward = p.help_reward
-            done = (action - 1 == self.kind and self.combination >> self.kind & 1
+            reward, mask = p.help_reward, self._masks[action]
+            done = (action - 1 == self.kind and self.combination & mask == mask
                     and rng.random() < p.success_p)
         if done:
             self.number += 1
             if self.number < p.errands:
-                self.kind = rng.randrange(p.n_capabilities)
+                self.kind = rng.randrange(self.n_kinds)
         terminated = self.number >= p.errands
         if terminated:
             reward += p.done_reward
@@ -120,16 +147,16 @@ class ErrandsTask(Task):
     def discretize(self, observation):
         number, kind = int(observation[0]), int(observation[1])
         if number >= self.params.errands:
-            return self.params.errands * self.params.n_capabilities
-        return number * self.params.n_capabilities + kind
+            return self.params.errands * self.n_kinds
+        return number * self.n_kinds + kind
 
     def state_features(self):
-        """Errand number (scaled) and a one-hot code of the kind."""
-        p = self.params
-        feats = np.zeros((self.n_discrete_states, p.n_capabilities + 1), dtype=np.float32)
+        """Errand number (scaled) and a one-hot code of the kind (k + m kinds)."""
+        p, kinds = self.params, self.n_kinds
+        feats = np.zeros((self.n_discrete_states, kinds + 1), dtype=np.float32)
         for s in range(self.n_discrete_states - 1):
-            feats[s, 0] = (s // p.n_capabilities) / p.errands
-            feats[s, 1 + s % p.n_capabilities] = 1.0
+            feats[s, 0] = (s // kinds) / p.errands
+            feats[s, 1 + s % kinds] = 1.0
         feats[-1, 0] = 1.0
         return feats
 
@@ -139,20 +166,24 @@ class ErrandsTask(Task):
 
         if self.random_capabilities:
             return None
-        p, n, k = self.params, self.n_discrete_states, self.params.n_capabilities
+        p, n, kinds = self.params, self.n_discrete_states, self.n_kinds
+        n_a = len(self.action_names)
         s = np.arange(n - 1)
-        number, kind = np.divmod(s, k)
-        ok = np.zeros((n - 1, k + 1))  # the probability that the step finishes the errand
+        number, kind = np.divmod(s, kinds)
+        # the probability that the step finishes the errand: action a - 1 serves kind a - 1
+        masks = np.array(self._masks, dtype=np.int64)
+        capable = self.combination & masks == masks
+        serves = (kind[:, None] == np.arange(-1, n_a - 1)) & capable
+        ok = p.success_p * serves
         ok[:, 0] = 1.0
-        ok[s, 1 + kind] = p.success_p * (self.combination >> kind & 1)
-        probs = np.zeros((n, k + 1, n))
-        probs[s[:, None], np.arange(k + 1), s[:, None]] = 1.0 - ok
-        more = number + 1 < p.errands  # the next errand, of each kind with 1 / k
-        nxt = (number[more] + 1)[:, None] * k + np.arange(k)
-        probs[s[more][:, None, None], np.arange(k + 1)[:, None], nxt[:, None, :]] = \
-            ok[more][:, :, None] / k
-        rewards = np.zeros((n, k + 1))
-        rewards[s] = np.where(np.arange(k + 1) == 0, p.self_reward, p.help_reward)
+        probs = np.zeros((n, n_a, n))
+        probs[s[:, None], np.arange(n_a), s[:, None]] = 1.0 - ok
+        more = number + 1 < p.errands  # the next errand, of each kind with 1 / (k + m)
+        nxt = (number[more] + 1)[:, None] * kinds + np.arange(kinds)
+        probs[s[more][:, None, None], np.arange(n_a)[:, None], nxt[:, None, :]] = \
+            ok[more][:, :, None] / kinds
+        rewards = np.zeros((n, n_a))
+        rewards[s] = np.where(np.arange(n_a) == 0, p.self_reward, p.help_reward)
         rewards[s[~more]] += ok[~more] * p.done_reward
         return TabularModel(probs, rewards, note="the time limit (max_steps) is left out")
 
@@ -165,7 +196,7 @@ SPEC = ComponentSpec(
     name="errands", kind="task", factory=_factory, params=ErrandsParams,
     gym_id="capframe/Errands-v0",
     description="k capabilities as a parameter (1-24): errands a person may help with, "
-                "each action needing one capability")
+                "each action needing one capability (or two: pair_kinds)")
 """The component, with its gymnasium id (declared here only)."""
 register_gym_id(SPEC)
 
