@@ -101,11 +101,15 @@ class DQN(RowLearner):
     """DQN over ``n_states`` state indices with a feature table (``features``: ``(n_states,
     d)`` or ``None`` for one-hot) and ``n_actions`` discrete actions; the network, its
     hand-written gradient and Adam step are :class:`~.network.QNetwork`'s. ``block``: states
-    per forward pass when acting values are refilled (default ``VALUE_BLOCK``)."""
+    per forward pass when acting values are refilled (default ``VALUE_BLOCK``). ``rows``:
+    instead of a table, an object that builds the input rows of a tensor of indices on
+    demand (``rows[idx]``, ``rows.width``, ``rows.digest``; ``dqn-conditioned`` at large
+    ``k``); the learner then keeps no table over its states (acting and target values per
+    batch, as for a task of more than ``TABLE_LIMIT`` states)."""
 
     def __init__(self, n_states: int, n_actions: int, params: DQNParams | None = None,
                  features: np.ndarray | None = None, meta: dict[str, Any] | None = None,
-                 block: int | None = None):
+                 block: int | None = None, rows=None):
         torch = require_torch()
         if n_states <= 0 or n_actions <= 0:
             raise ValueError(f"need n_states > 0 and n_actions > 0, got {n_states}, {n_actions}")
@@ -115,15 +119,21 @@ class DQN(RowLearner):
         self.device = dev = torch.device(resolve_device(p.device))
         self.n_states, self.n_actions = n_states, n_actions
         self.features = features = _checked_features(features, n_states)
-        self.in_dim = n_states if features is None else features.shape[1]
+        if rows is not None and features is not None:
+            raise ValueError("give a feature table or a row source, not both")
+        self._row_source = rows
+        self.in_dim = rows.width if rows is not None else \
+            n_states if features is None else features.shape[1]
         self.meta = {"learner": type(self).__name__, "n_states": int(n_states),
                      "n_actions": int(n_actions), "input": int(self.in_dim),
-                     "features": feature_digest(features), "params": attrs.asdict(p)}
+                     "features": rows.digest if rows is not None else feature_digest(features),
+                     "params": attrs.asdict(p)}
         self.meta.update(meta or {})
         self.net = QNetwork((self.in_dim, *p.hidden, n_actions), p.seed, dev, p.lr,
                             p.max_grad_norm)
-        self._F = None if features is None else torch.from_numpy(features).to(dev)
-        self._small = n_states <= TABLE_LIMIT
+        self._F = rows if rows is not None else \
+            None if features is None else torch.from_numpy(features).to(dev)
+        self._small = rows is None and n_states <= TABLE_LIMIT
         self._block = block or min(n_states, VALUE_BLOCK)
         self._all_idx = torch.arange(n_states, device=dev) if self._small else None
         self._values = ValueCache(self.net.layers, self._F, n_states, n_actions,
@@ -232,7 +242,7 @@ class DQN(RowLearner):
 
     def copy(self) -> DQN:
         new = DQN(self.n_states, self.n_actions, self.params, self.features, self.meta,
-                  self._block if self._block < self.n_states else None)
+                  self._block if self._block < self.n_states else None, self._row_source)
         new.load_state_dict(self.state_dict())
         return new
 
