@@ -45,7 +45,7 @@ def main(argv=None) -> None:
             run_args = argparse.Namespace(
                 agents=["rlc", "rlc-kexp"], seed=0, trials=args.trials,
                 episodes=args.episodes, persons=args.persons, workers=0,
-                pretrain_episodes=1500, out=tmp)
+                pretrain_episodes=1500, out=tmp, pair_kinds=0, max_block=0)
             got = [scaling.run_one(k, "factored", run_args, None)["wall_s"] for k in args.ks]
         for k, w in zip(args.ks, got):
             walls[k].append(w)

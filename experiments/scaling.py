@@ -11,6 +11,11 @@ process: its wall time and the peak resident memory of its largest process (``wa
 Writes ``OUT/k{K}-{model}/`` (ordinary run folders), ``OUT/scaling.json``, and prints the
 Markdown table of docs/scaling.md.
 
+``--pair-kinds -1`` adds k errand kinds that each need two capabilities (i and i + 1, a
+chain through all of them), so the outcome evidence couples capabilities and, with
+``--max-block`` below k, the factored model projects: the difference to the exact joint is
+then its approximation.
+
 Run: ``python experiments/scaling.py --out runs/scaling`` (the full table: 16 persons x 30
 trials, k = 4, 8, 12, 16, 24; about 40 min on 2 cores); ``--ks 4 8 --persons 4 --trials 2
 --episodes 200`` for a small one.
@@ -30,6 +35,7 @@ from pathlib import Path
 def config_text(k: int, model: str, args) -> str:
     agents = ", ".join(f'"{a}"' for a in args.agents)
     evidence = 'name = "outcome"' + ('\ntables = "pattern"' if model == "joint" else "")
+    block = f"\nmax_block = {args.max_block}" if model == "factored" and args.max_block else ""
     return f"""# experiments/scaling.py: k = {k}, the {model} model
 seed = {args.seed}
 
@@ -44,17 +50,25 @@ workers = {args.workers}
 [task]
 name = "errands"
 n_capabilities = {k}
+pair_kinds = {pairs(k, args)}
 
 [pretrain]
 episodes = {args.pretrain_episodes}
 combinations = "designed"
 
 [capability_model]
-name = "{model}"
+name = "{model}"{block}
 
 [[evidence]]
 {evidence}
 """
+
+
+def pairs(k: int, args) -> int:
+    """``--pair-kinds``: errand kinds needing two capabilities (-1: k of them, a chain
+    through every capability)."""
+    m = getattr(args, "pair_kinds", 0)
+    return k if m < 0 else min(m, k if k > 1 else 0)
 
 
 def run_one(k: int, model: str, args, bank: Path | None) -> dict:
@@ -62,7 +76,8 @@ def run_one(k: int, model: str, args, bank: Path | None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cfg = out.parent / f"k{k}-{model}.toml"
     cfg.write_text(config_text(k, model, args))
-    cmd = [sys.executable, "-m", "capframe", "run", str(cfg), "--out", str(out), "--quiet",
+    cmd = [sys.executable, "-c", "from capframe.cli import main; main()", "run", str(cfg),
+           "--out", str(out), "--quiet",
            "--no-plots"]
     if bank is not None:
         cmd += ["--bank", str(bank)]
@@ -112,6 +127,10 @@ def main(argv=None) -> None:
     ap.add_argument("--agents", nargs="+", default=["rlc", "rlc-kexp"])
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pair-kinds", type=int, default=0,
+                    help="errand kinds that need two capabilities, i and i + 1 (-1: k)")
+    ap.add_argument("--max-block", type=int, default=0,
+                    help="the factored model's max_block (0: its default)")
     ap.add_argument("--out", default="runs/scaling")
     args = ap.parse_args(argv)
     rows = []
