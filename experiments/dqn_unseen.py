@@ -13,8 +13,10 @@ optimal policy (value iteration on ``errands``' ``transition_model()``, the
 Writes ``OUT/dqn_unseen.json`` and prints the Markdown table.
 
 Run: ``python experiments/dqn_unseen.py --out runs/dqn_unseen`` (k = 12, where the unseen
-are enumerated, and 24; 6000 episodes, one gradient step per env step; about 4 min on 2
-cores); ``--ks 8 --episodes 200 --persons 4 --eval 5`` for a small one.
+are enumerated, and 24; 6000 episodes, one gradient step per env step; 6.6 min on 2 shared
+cores); ``--ks 24 --max-steps 150`` for errands with a longer time limit (random exploration
+rarely finishes at k = 24 within the default 30 steps); ``--ks 8 --episodes 200 --persons 4
+--eval 5`` for a small one.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ def config(k: int, args):
     estimator runs here; the config layer needs a valid one)."""
     return config_from_mapping({
         "seed": args.seed,
-        "task": {"name": "errands", "n_capabilities": k},
+        "task": {"name": "errands", "n_capabilities": k,
+                 **({"max_steps": args.max_steps} if args.max_steps else {})},
         "learner": {"name": "dqn-conditioned", "hidden": list(args.hidden), "lr": args.lr,
                     "train_freq": args.train_freq},
         "pretrain": {"episodes": 1, "random_episodes": args.episodes},
@@ -122,14 +125,15 @@ def _mean_sd(xs) -> str:
 def table(results: list[dict]) -> str:
     lines = ["| k | pre-training episodes | combinations told (of 2**k) | persons | n | "
              "Q(s, c) greedy return | unknown code | optimal | Q(s, c) / optimal gap | "
-             "pre-training / eval wall |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "within 0.5 of optimal | pre-training / eval wall |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for group, row in r["rows"].items():
             gap = [o - t for o, t in zip(row["optimal"], row["told"])]
             cells = [r["k"], r["episodes"], f"{r['seen']:,} of {r['combinations']:,}", group,
                      len(row["told"])]
             cells += [_mean_sd(xs) for xs in (row["told"], row["unknown"], row["optimal"], gap)]
+            cells.append(f"{sum(g <= 0.5 for g in gap)} of {len(gap)}")
             cells.append(f"{r['pretrain_s']} s / {r['eval_s']} s")
             lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines)
@@ -146,6 +150,8 @@ def main(argv=None) -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--train-freq", type=int, default=1,
                     help="env steps per gradient step (the learner's default: 4)")
+    ap.add_argument("--max-steps", type=int, default=0,
+                    help="errands' time limit (0: the task's, 30)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)

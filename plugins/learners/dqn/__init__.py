@@ -11,8 +11,8 @@ Two learners, swappable with ``tabular-q`` by the config's ``[learner] name`` al
 The modules: :mod:`.params` (the parameters), :mod:`.network` (the MLP, its hand-written
 backward pass and Adam), :mod:`.values` (cached acting values), :mod:`.replay` (the replay
 buffer), :mod:`.learner` (the learner), :mod:`.checkpoint` (its arrays), :mod:`.ensemble` and
-:mod:`.bank`. torch is imported only when a learner is built (``pip install
-'capframe[dqn]'``).
+:mod:`.bank` with :mod:`.slots` (the conditioned network beyond k = 6). torch is imported
+only when a learner is built (``pip install 'capframe[dqn]'``).
 """
 
 from __future__ import annotations
@@ -28,14 +28,17 @@ from .bank import (
     conditioned_features,
     conditioned_learner,
     conditioned_master,
+    slot_master,
 )
 from .ensemble import DQNEnsemble, member_seeds
 from .learner import DQN, task_features, task_meta
 from .params import DQNParams, resolve_device
+from .slots import SlotRows, combination_code
 
 __all__ = ["DQN", "ConditionedBank", "ConditionedBankBuilder", "ConditionedView",
-           "DQNEnsemble", "DQNParams", "condition_codes", "conditioned_features",
-           "conditioned_master", "member_seeds", "resolve_device", "task_features", "task_meta"]
+           "DQNEnsemble", "DQNParams", "SlotRows", "combination_code", "condition_codes",
+           "conditioned_features", "conditioned_master", "member_seeds", "resolve_device",
+           "slot_master", "task_features", "task_meta"]
 
 
 def dqn_learner(params: DQNParams, task) -> DQN | DQNEnsemble:
