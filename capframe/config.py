@@ -321,7 +321,7 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
     person = _person(data.get("person"), task, experiment, problems)
     if task is not None:
         problems.extend(evidence_problems(evidence, task, learner))
-        problems.extend(scale_problems(task, model, evidence, experiment, pretrain))
+        problems.extend(scale_problems(task, model, evidence, experiment, pretrain, learner))
     if problems:
         raise ConfigError(problems, source=source or None)
     return ExperimentConfig(seed=seed, experiment=experiment, agent=agent, pretrain=pretrain,

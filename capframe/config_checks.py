@@ -3,6 +3,8 @@ each evidence source needs, and whether the estimator fits the task's ``k``."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 from capframe.bank import bank_combinations
 from capframe.capabilities import MAX_EXACT_CAPABILITIES
 from capframe.errors import ConfigError
@@ -44,7 +46,7 @@ def evidence_problems(evidence, task, learner) -> list[str]:
     return problems
 
 
-def scale_problems(task, model, evidence, experiment, pretrain) -> list[str]:
+def scale_problems(task, model, evidence, experiment, pretrain, learner=None) -> list[str]:
     """Whether the capability model, the evidence, the bank and the persons fit ``k``: the
     model's own ``config_problems(task)`` (the exact joint beyond its ``k``), sources that
     enumerate ``2**k`` combinations under a factored model at large ``k``, a source that
@@ -57,7 +59,13 @@ def scale_problems(task, model, evidence, experiment, pretrain) -> list[str]:
         problems.extend(f"capability_model ({model.name}): {p}"
                         for p in check(model.params, probe))
     factored = model is not None and getattr(model.params, "factored", False)
-    designed = pretrain is not None and \
+    own_bank = getattr(learner, "bank", None) if learner is not None else None
+    if own_bank is not None:  # a learner with its own kind of bank (dqn-conditioned)
+        check_bank = getattr(own_bank, "config_problems", None)
+        if check_bank is not None and pretrain is not None:
+            problems.extend(check_bank(SimpleNamespace(evidence=evidence, pretrain=pretrain),
+                                       space))
+    designed = own_bank is None and pretrain is not None and \
         bank_combinations(pretrain.combinations, space, probe.requirement_matrix) is not None
     if factored and k > DENSE_LIMIT and not getattr(probe, "has_factored_outcomes", False):
         problems.append(f"task {task.name!r} does not declare has_factored_outcomes, so what "
@@ -78,7 +86,8 @@ def scale_problems(task, model, evidence, experiment, pretrain) -> list[str]:
                 f"{pretrain.combinations!r} at k = {k}: policies for the persons that cover "
                 "each action's requirements, not all 2**k). Leave the source out, or set "
                 f"pretrain.combinations = \"all\" (k <= {MAX_EXACT_CAPABILITIES})")
-    if pretrain is not None and pretrain.combinations == "all" and k > MAX_EXACT_CAPABILITIES:
+    if own_bank is None and pretrain is not None and pretrain.combinations == "all" and \
+            k > MAX_EXACT_CAPABILITIES:
         problems.append(f"pretrain.combinations = \"all\": 2**{k} policies at k = {k}; use "
                         "\"designed\" (or \"auto\")")
     if experiment is not None and not experiment.combinations:

@@ -221,3 +221,15 @@ def test_add_factors_checks_and_keeps_the_belief_and_contributions_are_recorded(
     assert rows and all(r["source"] == "outcome" for r in rows)
     # one source: its term alone is the whole update
     assert all(np.allclose(r["alone"], r["after"], atol=1e-12) for r in rows)
+
+
+def test_a_learner_with_its_own_bank_is_checked_by_that_bank_not_as_a_designed_one():
+    data = {"experiment": {"trials": 1, "episodes": 5, "agents": ["rlc"], "persons": 4},
+            "learner": {"name": "dqn-conditioned"},
+            "pretrain": {"episodes": 10, "random_episodes": 100},
+            "evidence": [{"name": "outcome"}, {"name": "policy"}]}
+    # k = 8: a designed tabular bank could not serve the policy source; dqn-conditioned can
+    cfg = config_from_mapping({**data, "task": {"name": "errands", "n_capabilities": 8}})
+    assert cfg.learner.name == "dqn-conditioned"
+    with pytest.raises(ConfigError, match="answers every combination at once only up to"):
+        config_from_mapping({**data, "task": {"name": "errands", "n_capabilities": 13}})
