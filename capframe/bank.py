@@ -13,6 +13,7 @@ import numpy as np
 from capframe.capabilities import CapabilitySpace
 from capframe.checkpoint import ArraySpec, load_arrays, prefixed, save_arrays
 from capframe.errors import CheckpointError
+from capframe.factors import with_pattern
 from capframe.interfaces import Learner
 from capframe.outcomes import FORMAT as OUTCOME_FORMAT
 from capframe.outcomes import OutcomeCounts
@@ -35,12 +36,7 @@ def designed_combinations(requirements: np.ndarray) -> list[int]:
     full = (1 << k) - 1
     out = {full, 0}
     for row in {tuple(np.flatnonzero(r).tolist()) for r in req}:
-        for pattern in range(1 << len(row)):
-            c = full
-            for b, j in enumerate(row):
-                if not pattern >> b & 1:
-                    c &= ~(1 << j)
-            out.add(c)
+        out.update(with_pattern(row, pattern, k) for pattern in range(1 << len(row)))
     return sorted(out)
 
 

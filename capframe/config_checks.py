@@ -8,7 +8,10 @@ from types import SimpleNamespace
 from capframe.bank import bank_combinations
 from capframe.capabilities import MAX_EXACT_CAPABILITIES
 from capframe.errors import ConfigError
-from capframe.factors import DENSE_LIMIT
+from capframe.factors import DENSE_LIMIT, gives_factors
+
+MAX_SAMPLED_PERSONS = 100_000
+"""The most persons ``experiment.persons`` samples."""
 
 EVERY_PERSON_LIMIT = 4096
 """``experiment.persons = 0`` runs every combination: refused beyond this many."""
@@ -75,10 +78,13 @@ def scale_problems(task, model, evidence, experiment, pretrain, learner=None) ->
     for i, c in enumerate(evidence):
         if not c.enabled:
             continue
-        if factored and k > DENSE_LIMIT and not _gives_factors(c.spec.factory):
+        if factored and k > DENSE_LIMIT and not (isinstance(c.spec.factory, type) and gives_factors(c.spec.factory)):
             problems.append(f"evidence[{i}] ({c.name}): scores all 2**{k} combinations; the "
                             f"factored model takes such a source up to k = {DENSE_LIMIT}. "
                             "Use sources that give factors over C(a), such as \"outcome\"")
+        bank_check = getattr(c.params, "designed_bank_problems", None)
+        if designed and bank_check is not None:
+            problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in bank_check(probe))
         if designed and getattr(c.spec.params, "needs_every_policy", False):
             problems.append(
                 f"evidence[{i}] ({c.name}): scores every combination's pre-trained policy, "
@@ -90,8 +96,23 @@ def scale_problems(task, model, evidence, experiment, pretrain, learner=None) ->
             k > MAX_EXACT_CAPABILITIES:
         problems.append(f"pretrain.combinations = \"all\": 2**{k} policies at k = {k}; use "
                         "\"designed\" (or \"auto\")")
+    problems.extend(_person_problems(experiment, space))
+    return problems
+
+
+def _person_problems(experiment, space) -> list[str]:
+    """``experiment.persons`` against ``combinations`` and the ``2**k`` there are."""
+    problems: list[str] = []
+    k = space.k
+    if experiment is not None and experiment.combinations and experiment.persons:
+        problems.append("experiment: persons and combinations both given; name the persons "
+                        "(combinations) or sample them (persons), not both")
     if experiment is not None and not experiment.combinations:
-        if experiment.persons > space.n_combinations:
+        if experiment.persons > MAX_SAMPLED_PERSONS:
+            problems.append(f"experiment.persons = {experiment.persons:,}: at most "
+                            f"{MAX_SAMPLED_PERSONS:,} sampled persons (each runs "
+                            "experiment.trials trials)")
+        elif experiment.persons > space.n_combinations:
             problems.append(f"experiment.persons = {experiment.persons}: only "
                             f"{space.n_combinations} distinct persons at k = {k}")
         elif not experiment.persons and space.n_combinations > EVERY_PERSON_LIMIT:
@@ -99,11 +120,3 @@ def scale_problems(task, model, evidence, experiment, pretrain, learner=None) ->
                             "experiment.persons = N to sample N of them (or name them in "
                             "experiment.combinations)")
     return problems
-
-
-def _gives_factors(factory) -> bool:
-    from capframe.interfaces import EvidenceSource
-
-    method = getattr(factory, "log_likelihood_factors", None) if isinstance(factory, type) \
-        else None
-    return method is not None and method is not EvidenceSource.log_likelihood_factors

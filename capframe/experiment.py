@@ -84,7 +84,7 @@ def combinations(cfg: ExperimentConfig, space) -> list[int]:
     seed alone), or all ``2**k``."""
     names = cfg.experiment.combinations
     if not names and cfg.experiment.persons:
-        return seeding.sampled_persons(space.k, cfg.experiment.persons, cfg.seed)
+        return list(seeding.sampled_persons(space.k, cfg.experiment.persons, cfg.seed))
     if not names:
         return list(range(space.n_combinations))
     return [space.combination_index(n) for n in names]

@@ -61,8 +61,9 @@ def expand(factors: Sequence[Factor], k: int) -> np.ndarray:
 
 def check_factors(factors, k: int, source: str, step: int = 0) -> list[Factor]:
     """``factors`` as a list of ``(scope, float64 table)``, checked: each scope distinct
-    increasing capability indices in ``0..k - 1``, each table ``2**len(scope)`` values,
-    finite or ``-inf``. Raises :class:`EvidenceError` naming the source, the step and what
+    increasing capability indices in ``0..k - 1`` (a tuple or list of Python or numpy
+    integers), each table ``2**len(scope)`` values, finite or ``-inf``; a factor with an
+    empty scope is a constant and is dropped (refused if it is ``-inf``). Raises :class:`EvidenceError` naming the source, the step and what
     is wrong."""
     where = f"evidence source {source!r} at step {step}"
     if isinstance(factors, np.ndarray) or not isinstance(factors, (list, tuple)):
@@ -74,6 +75,10 @@ def check_factors(factors, k: int, source: str, step: int = 0) -> list[Factor]:
             raise EvidenceError(f"{where}: factor {i} is not a (scope, table) pair: "
                                 f"{str(item)[:60]}")
         scope, table = item
+        if isinstance(scope, (tuple, list)) and all(
+                isinstance(j, (int, np.integer)) and not isinstance(j, (bool, np.bool_))
+                for j in scope):
+            scope = tuple(int(j) for j in scope)
         if not isinstance(scope, tuple) or not all(
                 type(j) is int and 0 <= j < k for j in scope) or \
                 any(a >= b for a, b in zip(scope, scope[1:])):
@@ -91,5 +96,30 @@ def check_factors(factors, k: int, source: str, step: int = 0) -> list[Factor]:
         if not np.isfinite(arr).all() and (np.isnan(arr).any() or (arr == np.inf).any()):
             raise EvidenceError(f"{where}: factor {i} holds NaN or +inf; only finite values "
                                 "and -inf (ruled out) are valid")
+        if not scope:  # a constant: the same for every combination
+            if arr[0] == -np.inf:
+                raise EvidenceError(f"{where}: factor {i} has an empty scope and -inf: it "
+                                    "rules out every combination")
+            continue
         out.append((scope, arr))
     return out
+
+
+def with_pattern(scope: Sequence[int], pattern: int, k: int) -> int:
+    """The combination with ``pattern`` on ``scope`` (bit ``b`` of ``pattern`` is
+    ``scope[b]``) and every other capability present."""
+    c = (1 << k) - 1
+    for b, j in enumerate(scope):
+        if not pattern >> b & 1:
+            c &= ~(1 << j)
+    return c
+
+
+def gives_factors(source) -> bool:
+    """Whether ``source`` (an evidence source or its class) overrides
+    :meth:`~capframe.interfaces.EvidenceSource.log_likelihood_factors`."""
+    from capframe.interfaces import EvidenceSource
+
+    cls = source if isinstance(source, type) else type(source)
+    method = getattr(cls, "log_likelihood_factors", None)
+    return method is not None and method is not EvidenceSource.log_likelihood_factors

@@ -7,6 +7,7 @@ are identical whatever the number of workers. No global RNG is touched.
 
 from __future__ import annotations
 
+import functools
 import random
 
 import numpy as np
@@ -36,7 +37,8 @@ def numpy_rng(root: int, purpose: int, *indices: int) -> np.random.Generator:
     return np.random.default_rng(seed_sequence(root, purpose, *indices))
 
 
-def sampled_persons(k: int, n: int, seed: int) -> list[int]:
+@functools.lru_cache(maxsize=16)
+def sampled_persons(k: int, n: int, seed: int) -> tuple[int, ...]:
     """``n`` distinct combinations of ``k`` capabilities, uniformly at random: the first
     ``n`` distinct draws of the seed's stream, sorted."""
     rng = numpy_rng(seed, PERSONS, k)
@@ -47,4 +49,4 @@ def sampled_persons(k: int, n: int, seed: int) -> list[int]:
             got.setdefault(sum(w for w, b in zip(weights, row) if b))
             if len(got) == n:
                 break
-    return sorted(got)
+    return tuple(sorted(got))

@@ -21,7 +21,7 @@ import numpy as np
 
 from capframe.capabilities import CapabilitySpace, enabled_from_marginals
 from capframe.errors import ConfigError, EvidenceError
-from capframe.factors import DENSE_LIMIT, check_factors, expand
+from capframe.factors import DENSE_LIMIT, check_factors, expand, gives_factors
 from capframe.session_inputs import _flags, _index, _real, _short, as_row
 from capframe.interfaces import CapabilityModel, EvidenceBatch, EvidenceContext, EvidenceSource
 
@@ -43,15 +43,9 @@ def _reads(source: EvidenceSource) -> frozenset[str]:
     return declared
 
 
-def _gives_factors(source: EvidenceSource) -> bool:
-    """Whether ``source`` overrides :meth:`EvidenceSource.log_likelihood_factors`."""
-    method = getattr(type(source), "log_likelihood_factors", None)
-    return method is not None and method is not EvidenceSource.log_likelihood_factors
-
-
 def _check_scale(sources, k: int) -> None:
     """Beyond ``DENSE_LIMIT`` capabilities every source must give factors."""
-    dense = [getattr(s, "name", type(s).__name__) for s in sources if not _gives_factors(s)]
+    dense = [getattr(s, "name", type(s).__name__) for s in sources if not gives_factors(s)]
     if dense and k > DENSE_LIMIT:
         raise ConfigError(
             f"evidence source(s) {dense} score all 2**{k} combinations (log_likelihood), "
@@ -361,7 +355,7 @@ class Session:
             if len(view) == 0:
                 parts.append((src, []))
                 continue
-            if _gives_factors(src):
+            if gives_factors(src):
                 got = check_factors(src.log_likelihood_factors(view), k, name, self.n_evidence)
             else:
                 ll = np.asarray(src.log_likelihood(view), dtype=np.float64)

@@ -47,7 +47,6 @@ def _real(value: Any) -> None:
                             f"{_short(value)} ({type(value).__name__})")
 
 
-
 def as_row(enabled, n: int) -> np.ndarray:
     """``enabled`` (action indices or a bool mask over ``n`` actions) as a new bool row,
     checked (:meth:`capframe.session.Session.observe`)."""

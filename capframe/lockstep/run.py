@@ -60,6 +60,16 @@ def engine_problems(cfg, task) -> list[str]:
         elif ev.name != "outcome":
             problems.append(f"evidence {ev.name!r}: the lock-step engine has the outcome "
                             "and policy sources only")
+    from capframe.bank import bank_combinations
+
+    if bank_combinations(cfg.pretrain.combinations, task.capability_space,
+                         task.requirement_matrix) is not None:
+        problems.append("a designed bank (pretrain.combinations): the lock-step engine reads a "
+                        "policy per combination")
+    if any(ev.enabled and ev.name == "outcome" and ev.params.tables == "pattern"
+           for ev in cfg.evidence):
+        problems.append("evidence 'outcome' with tables = \"pattern\" is not in the lock-step "
+                        "engine")
     if cfg.capability_model.name != "joint" or cfg.capability_model.params.forgetting:
         problems.append("capability model: the lock-step engine has the joint model "
                         "without forgetting")

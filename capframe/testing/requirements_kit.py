@@ -72,20 +72,29 @@ def _mask(probe, a: int) -> int:
 
 
 def requirement_pairs(probe, seed: int = 0, random_pairs: int = 12) -> list[tuple]:
-    """``(a, c, c2)`` triples: persons ``c`` and ``c2`` differ only outside ``C(a)``."""
+    """``(a, c, c2)`` triples: persons ``c`` and ``c2`` differ only outside ``C(a)``: for
+    k <= 6 every person against each one-capability change outside ``C(a)``; beyond, the
+    all-capable person against all of them at once and each one alone, and a seeded
+    sample of both kinds."""
     space = probe.capability_space
     full, n_actions = space.n_combinations - 1, probe.action_space.n
     outside = [full & ~_mask(probe, a) for a in range(n_actions)]
-    if space.k <= 6:
+    bits = [[1 << j for j in range(space.k) if out >> j & 1] for out in outside]
+    if space.k <= 6:  # every person against all changes outside C(a) at once and against
+        # each one-capability change: complete, as such changes join every such pair
         return [(a, c, c ^ out) for a, out in enumerate(outside) if out
-                for c in range(full + 1) if c < c ^ out]
+                for c in range(full + 1) if c < c ^ out] + \
+            [(a, c, c ^ b) for a, flips in enumerate(bits) for b in flips
+             for c in range(full + 1) if c < c ^ b]
     pairs = [(a, full, full ^ out) for a, out in enumerate(outside) if out]
+    pairs += [(a, full, full ^ b) for a, flips in enumerate(bits) for b in flips]
     rng = np.random.default_rng(seed)
     actions = [a for a, out in enumerate(outside) if out]
     for _ in range(random_pairs if actions else 0):
         a = actions[int(rng.integers(len(actions)))]
         c = int(rng.integers(full + 1))
         pairs.append((a, c, c ^ outside[a]))
+        pairs.append((a, c, c ^ bits[a][int(rng.integers(len(bits[a])))]))
     return pairs
 
 

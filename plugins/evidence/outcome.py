@@ -58,11 +58,15 @@ import attrs
 import numpy as np
 
 import capframe
+from capframe.capabilities import MAX_EXACT_CAPABILITIES
 from capframe.errors import ConfigError
 from capframe.factors import expand
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
 from capframe.validators import one_of, positive
+from capframe_plugins.evidence.outcome_table import OutcomeTable
+
+__all__ = ["MODELS", "OutcomeEvidence", "OutcomeEvidenceParams", "OutcomeTable"]
 
 MODELS = ("auto", "task", "counts")
 
@@ -119,141 +123,27 @@ class OutcomeEvidenceParams:
         if self.model == "task" and not _declares_model(task):
             problems.append(f"model = \"task\" needs the task's transition_model(); "
                             f"{type(task).__name__} declares none (use \"counts\" or \"auto\")")
+        k = task.capability_space.k
+        if self.tables == "combination" and k > MAX_EXACT_CAPABILITIES:
+            problems.append(f"tables = \"combination\" keeps 2**{k} columns per state and "
+                            f"action at k = {k} (at most k = {MAX_EXACT_CAPABILITIES}); use "
+                            "\"pattern\" or \"auto\" with a task that declares "
+                            "has_factored_outcomes")
         return problems
 
-
-class OutcomeTable:
-    """The model of every combination at every ``(s, a)``: ``entries[s * A + a] = (columns,
-    totals, pooled total)``, ``columns[outcome] = (counts per combination, pooled count)``."""
-
-    def __init__(self, n_combinations: int, n_actions: int, key_kind: str):
-        self.n_combinations = n_combinations
-        self.n_actions = n_actions
-        self.key_kind = key_kind
-        """``"state-reward"`` (``(s', r, terminated)``), ``"state"`` (``(s', terminated)``)
-        or ``"model"`` (``(s', False)``, or ``(-1, True)`` for every terminal step)."""
-        self.entries: dict[int, tuple[dict, list[float], float]] = {}
-
-    def key(self, next_state, reward, terminated):
-        if self.key_kind == "model":
-            return (-1, True) if terminated else (int(next_state), False)
-        if self.key_kind == "state":
-            return (int(next_state), bool(terminated))
-        return (int(next_state), float(reward), bool(terminated))
-
-    def add(self, combination: int, sa: int, key, weight: float) -> None:
-        entry = self.entries.get(sa)
-        if entry is None:
-            entry = self.entries[sa] = ({}, [0.0] * self.n_combinations, [0.0])
-        cols, totals, pooled = entry
-        col = cols.get(key)
-        if col is None:
-            col = cols[key] = ([0.0] * self.n_combinations, [0.0])
-        col[0][combination] += weight
-        col[1][0] += weight
-        totals[combination] += weight
-        pooled[0] += weight
-
-    def freeze(self) -> "OutcomeTable":
-        """Plain tuples and floats, for the hot path."""
-        self.entries = {
-            sa: ({k: (tuple(v[0]), v[1][0]) for k, v in cols.items()}, tuple(totals), pooled[0])
-            for sa, (cols, totals, pooled) in self.entries.items()}
-        return self
-
-    @classmethod
-    def from_counts(cls, counts, n_actions: int, reward: bool, *, pool_equal: bool = False,
-                    alpha: float = 1.0, beta: float = 1.0) -> "OutcomeTable":
-        table = cls(counts.n_combinations, n_actions, "state-reward" if reward else "state")
-        # sorted: the same table whether the counts were just recorded or loaded from a file
-        for (c, s, a, s2, r, t), n in sorted(counts.counts.items()):
-            table.add(c, s * n_actions + a, table.key(s2, r, t), float(n))
-        if pool_equal:
-            table.merge_equal(alpha, beta)
-        return table.freeze()
-
-    def merge_equal(self, alpha: float, beta: float) -> None:
-        """``pool_equal`` (see :class:`OutcomeEvidenceParams`), on the unfrozen table: at
-        each ``(s, a)``, two combinations that differ in one capability are linked when one
-        shared Dirichlet-multinomial explains their counts better than two (a Bayes factor
-        above 1, the shared prior ``alpha * pool``); every connected group of combinations
-        then predicts from its summed counts."""
-        n_comb = self.n_combinations
-        k = n_comb.bit_length() - 1
-        lgamma = math.lgamma
-        for cols, totals, pooled in self.entries.values():
-            keys = list(cols)
-            prior = [alpha * cols[o][1][0] / (pooled[0] + beta) for o in keys]
-            a_sum = alpha * pooled[0] / (pooled[0] + beta)  # the novel mass has no counts
-
-            def log_dm(vec):
-                out = lgamma(a_sum) - lgamma(a_sum + sum(vec))
-                for a_o, n_o in zip(prior, vec):
-                    if n_o:
-                        out += lgamma(a_o + n_o) - lgamma(a_o)
-                return out
-
-            vectors = [[cols[o][0][c] for o in keys] for c in range(n_comb)]
-            alone = [log_dm(v) for v in vectors]
-            group = list(range(n_comb))
-
-            def root(c):
-                while group[c] != c:
-                    group[c] = group[group[c]]
-                    c = group[c]
-                return c
-
-            for c0 in range(n_comb):
-                for j in range(k):
-                    c1 = c0 | 1 << j
-                    if c1 == c0:
-                        continue
-                    merged = [x + y for x, y in zip(vectors[c0], vectors[c1])]
-                    if log_dm(merged) > alone[c0] + alone[c1]:
-                        group[root(c1)] = root(c0)
-            members: dict[int, list[int]] = {}
-            for c in range(n_comb):
-                members.setdefault(root(c), []).append(c)
-            for same in members.values():
-                if len(same) < 2:
-                    continue
-                total = sum(totals[c] for c in same)
-                for o in keys:
-                    col = cols[o][0]
-                    summed = sum(col[c] for c in same)
-                    for c in same:
-                        col[c] = summed
-                for c in same:
-                    totals[c] = total
-
-    @classmethod
-    def from_models(cls, models, n_actions: int, strength: float) -> "OutcomeTable":
-        """``models[c]``: a :class:`capframe.planning.TabularModel` per combination."""
-        table = cls(len(models), n_actions, "model")
-        for c, model in enumerate(models):
-            table.add_model(model, c, strength)
-        return table.freeze()
-
-    def add_model(self, model, column: int, strength: float, actions=None) -> None:
-        """``model``'s outcomes (a :class:`capframe.planning.TabularModel`) as ``strength``
-        pseudo-observations per ``(s, a)`` into ``column``; only ``actions`` if given."""
-        probs = np.asarray(model.probs, dtype=np.float64)
-        n, n_a, _ = probs.shape
-        if n_a != self.n_actions:
-            raise ConfigError(f"outcome evidence: the transition model has {n_a} actions, "
-                              f"the task {self.n_actions}")
-        if actions is not None:
-            keep = np.zeros(n_a, dtype=bool)
-            keep[list(actions)] = True
-            probs = np.where(keep[None, :, None], probs, 0.0)
-        s_idx, a_idx, s2_idx = np.nonzero(probs > 0)
-        for s, a, s2 in zip(s_idx.tolist(), a_idx.tolist(), s2_idx.tolist()):
-            self.add(column, s * n_a + a, (s2, False), strength * float(probs[s, a, s2]))
-        end = 1.0 - probs.sum(axis=2)
-        if actions is not None:
-            end[:, ~keep] = 0.0
-        for s, a in zip(*np.nonzero(end > 1e-12)):
-            self.add(column, int(s) * n_a + int(a), (-1, True), strength * float(end[s, a]))
+    def designed_bank_problems(self, task) -> list[str]:
+        """With a designed bank, pre-training counted only its persons: counts per
+        combination would leave every other combination at the shared pool. Counts per
+        pattern of ``C(a)`` (a task with ``has_factored_outcomes``) cover them all."""
+        counts = self.model == "counts" or (self.model == "auto" and not _declares_model(task))
+        if not counts:
+            return []
+        if self.tables == "combination" or not getattr(task, "has_factored_outcomes", False):
+            return ["outcome counts from a designed bank cover only its persons, not every "
+                    "combination: give the task has_factored_outcomes (counts per pattern "
+                    "of C(a)) or a transition_model(), or set pretrain.combinations = "
+                    "\"all\""]
+        return []
 
 
 class OutcomeEvidence(EvidenceSource):
@@ -274,7 +164,13 @@ class OutcomeEvidence(EvidenceSource):
         super().bind(context)
         self._scopes = None
         tables = self.params.tables
-        if tables == "pattern" or (tables == "auto" and getattr(context, "factored", False)):
+        designed = getattr(context.bank, "combinations", None) is not None and \
+            self._model_kind(context) == "counts"  # counts of the designed persons only
+        if designed and self.params.designed_bank_problems(context.task):
+            raise ConfigError(f"evidence 'outcome': "
+                              f"{self.params.designed_bank_problems(context.task)[0]}")
+        if tables == "pattern" or (tables == "auto" and (
+                getattr(context, "factored", False) or designed)):
             from capframe_plugins.evidence.outcome_factored import pattern_table
 
             self.table, self._scopes = pattern_table(self, context)
@@ -292,14 +188,12 @@ class OutcomeEvidence(EvidenceSource):
         return kind
 
     def _table_for(self, context) -> OutcomeTable:
-        task = context.task
-        if task is None or not getattr(task, "n_discrete_states", 0):
-            raise ConfigError(
-                "evidence 'outcome' needs a task with discrete state indices "
-                f"(n_discrete_states > 0); {type(task).__name__ if task else 'no task'} has "
-                "none")
+        task = needs_states(context)
         kind = self._model_kind(context)
         p = self.params
+        if context.capability_space.k > MAX_EXACT_CAPABILITIES:  # 2**k simulated persons
+            raise ConfigError(f"evidence 'outcome': a table per combination at k = "
+                              f"{context.capability_space.k}; use tables = \"pattern\"")
         cache_key = ("outcome-table", kind, p.strength, p.reward, p.pool_equal, p.alpha,
                      p.beta)
         bank = context.bank
@@ -458,6 +352,17 @@ class OutcomeEvidence(EvidenceSource):
             for c in range(len(acc)):
                 acc[c] += log(keep * (counts[c] + prior) / (totals[c] + n + alpha) + floor)
         return [(scope, np.array(v)) for scope, v in out.items()]
+
+
+def needs_states(context):
+    """The context's task, which must have discrete state indices."""
+    task = context.task
+    if task is None or not getattr(task, "n_discrete_states", 0):
+        raise ConfigError(
+            "evidence 'outcome' needs a task with discrete state indices "
+            f"(n_discrete_states > 0); {type(task).__name__ if task else 'no task'} has "
+            "none")
+    return task
 
 
 def _declares_model(task) -> bool:

@@ -22,19 +22,11 @@ from __future__ import annotations
 import numpy as np
 
 from capframe.errors import ConfigError
+from capframe.factors import with_pattern
 
 
 def _pattern(combination: int, scope: tuple[int, ...]) -> int:
     return sum(1 << b for b, j in enumerate(scope) if combination >> j & 1)
-
-
-def _person(scope: tuple[int, ...], pattern: int, k: int) -> int:
-    """Everyone present, except the capabilities of ``scope`` that ``pattern`` lacks."""
-    c = (1 << k) - 1
-    for b, j in enumerate(scope):
-        if not pattern >> b & 1:
-            c &= ~(1 << j)
-    return c
 
 
 def outcome_scopes(task, requirements) -> list[tuple[int, ...]]:
@@ -49,12 +41,10 @@ def outcome_scopes(task, requirements) -> list[tuple[int, ...]]:
 def pattern_table(source, context):
     """``(OutcomeTable, scopes)``: the table whose column at ``(s, a)`` is a pattern of
     ``scopes[a]`` (the capability indices of ``C(a)``, increasing)."""
-    from capframe_plugins.evidence.outcome import OutcomeTable, _simulated_person
+    from capframe_plugins.evidence.outcome import _simulated_person, needs_states
+    from capframe_plugins.evidence.outcome_table import OutcomeTable
 
-    task = context.task
-    if task is None or not getattr(task, "n_discrete_states", 0):
-        raise ConfigError("evidence 'outcome' needs a task with discrete state indices "
-                          "(n_discrete_states > 0)")
+    task = needs_states(context)
     req = np.asarray(context.requirements, dtype=bool)
     k = req.shape[1]
     scopes = outcome_scopes(task, req)
@@ -70,7 +60,7 @@ def pattern_table(source, context):
         for scope in sorted(set(scopes)):
             actions = [a for a, s in enumerate(scopes) if s == scope]
             for pattern in range(1 << len(scope)):
-                model = _simulated_person(context, _person(scope, pattern, k)
+                model = _simulated_person(context, with_pattern(scope, pattern, k)
                                           ).transition_model()
                 if model is None:
                     if p.model == "auto":
@@ -91,7 +81,7 @@ def pattern_table(source, context):
 
 
 def _from_counts(context, scopes, width: int, reward: bool):
-    from capframe_plugins.evidence.outcome import OutcomeTable
+    from capframe_plugins.evidence.outcome_table import OutcomeTable
 
     bank = context.bank
     counts = getattr(bank, "outcomes", None) if bank is not None else None

@@ -10,7 +10,7 @@ import capframe
 from capframe.bank import PolicyBank, designed_combinations
 from capframe.config import config_from_mapping
 from capframe.errors import CheckpointError, ConfigError
-from capframe.factors import expand
+from capframe.factors import check_factors, expand
 from capframe.interfaces import EvidenceSource
 from capframe.session import Session
 from capframe_plugins.evidence.outcome import OutcomeEvidence
@@ -195,7 +195,7 @@ def test_sampled_persons_are_distinct_seeded_and_cover_both_values():
     assert len(set(got)) == 16 and all(0 <= c < 1 << 24 for c in got)
     bits = np.array([[c >> j & 1 for j in range(24)] for c in got])
     assert 0.3 < bits.mean() < 0.7
-    assert sampled_persons(3, 8, seed=0) == list(range(8))
+    assert sampled_persons(3, 8, seed=0) == tuple(range(8))
 
 
 def test_add_factors_checks_and_keeps_the_belief_and_contributions_are_recorded():
@@ -233,3 +233,49 @@ def test_a_learner_with_its_own_bank_is_checked_by_that_bank_not_as_a_designed_o
     assert cfg.learner.name == "dqn-conditioned"
     with pytest.raises(ConfigError, match="answers every combination at once only up to"):
         config_from_mapping({**data, "task": {"name": "errands", "n_capabilities": 13}})
+
+
+def test_what_a_designed_bank_or_a_large_k_cannot_give_outcome_evidence_is_refused():
+    # counts from a designed bank cover its persons only: per combination they would leave
+    # every other person at the shared pool, so a task without factored outcomes is refused
+    data = config(8, capability_model={"name": "joint"}, pretrain={"combinations": "designed"})
+    data["evidence"] = [{"name": "outcome", "model": "counts", "tables": "combination"}]
+    with pytest.raises(ConfigError, match="cover only its persons"):
+        config_from_mapping(data)
+    data["evidence"] = [{"name": "outcome", "model": "counts"}]  # auto: per pattern of C(a)
+    assert config_from_mapping(data).evidence[0].params.tables == "auto"
+    data = config(24)
+    data["evidence"] = [{"name": "outcome", "tables": "combination"}]
+    with pytest.raises(ConfigError, match="2\\*\\*24 columns"):
+        config_from_mapping(data)
+    with pytest.raises(ConfigError, match="persons and combinations both given"):
+        config_from_mapping(config(4, experiment={"persons": 2, "combinations": ["none"]}))
+    with pytest.raises(ConfigError, match="at most 100,000 sampled persons"):
+        config_from_mapping(config(24, experiment={"persons": 10**6}))
+
+
+def test_a_designed_bank_with_counts_uses_pattern_tables_and_gets_persons_it_never_saw_right(
+        tmp_path):
+    from capframe.config import config_from_mapping as load
+    from capframe.experiment import run_experiment
+
+    data = config(4, capability_model={"name": "joint"},
+                  pretrain={"combinations": "designed", "episodes": 300})
+    # all 16 persons; the bank holds 6 of them. With a table per combination (measured:
+    # 0.8125 of the runs all right, the persons outside the bank wrong) instead of per
+    # pattern of C(a), this fails
+    data["experiment"] = {"trials": 1, "episodes": 150, "agents": ["rlc-kexp"]}
+    data["evidence"] = [{"name": "outcome", "model": "counts"}]
+    summary = run_experiment(load(data), tmp_path / "run", workers=1, plots=False)
+    est = summary["agents"]["rlc-kexp"]["estimates"]
+    assert est["runs_all_right_at_end"] == 1.0
+
+
+def test_factor_scopes_accept_numpy_integers_and_constants_are_dropped():
+    from capframe.errors import EvidenceError
+
+    got = check_factors([(tuple(np.flatnonzero([0, 1, 1])), np.zeros(4)),
+                         ((), np.array([3.0]))], 3, "src")
+    assert got[0][0] == (1, 2) and type(got[0][0][0]) is int and len(got) == 1
+    with pytest.raises(EvidenceError, match="empty scope and -inf"):
+        check_factors([((), np.array([-np.inf]))], 3, "src")

@@ -24,8 +24,12 @@ CHECK = "each action's outcome depends only on the capabilities it requires"
 class NeedsLiftToo(ErrandsTask):
     """Errands whose ``ask_walk_fast`` also needs ``lift`` to succeed, undeclared."""
 
+    def _broken(self):
+        """Whether ``ask_walk_fast`` fails for this person whatever their walk_fast."""
+        return not self.person_has("lift")
+
     def step_index(self, action):
-        if action == 1 and not self.person_has("lift"):
+        if action == 1 and self._broken():
             saved, self.combination = self.combination, self.combination & ~1
             try:
                 return super().step_index(action)
@@ -35,7 +39,7 @@ class NeedsLiftToo(ErrandsTask):
 
     def transition_model(self):
         model = super().transition_model()
-        if model is None or self.person_has("lift"):
+        if model is None or not self._broken():
             return model
         k, p = self.params.n_capabilities, self.params
         for s in range(0, self.n_discrete_states - 1, k):  # the walk_fast errands
@@ -43,6 +47,15 @@ class NeedsLiftToo(ErrandsTask):
             model.probs[s, 1, s] = 1.0
             model.rewards[s, 1] = p.help_reward
         return model
+
+
+class NeedsLiftLikeStairs(NeedsLiftToo):
+    """``ask_walk_fast`` fails unless the person has both or neither of ``stairs`` and
+    ``lift``: flipping both at once (everything outside C(a) at k = 3) keeps the outcome,
+    flipping one changes it."""
+
+    def _broken(self):
+        return self.person_has("lift") != self.person_has("stairs")
 
 
 class NeedsLiftTooNoModel(NeedsLiftToo):
@@ -95,6 +108,14 @@ def test_a_hidden_capability_is_caught_and_named(cls, how, k):
     assert failed == [CHECK]
 
 
+def test_a_dependence_that_flipping_everything_outside_hides_is_caught():
+    # at k = 3 the capabilities outside ask_walk_fast's C(a) are stairs and lift: flipping
+    # both keeps "lift == stairs", so only the one-capability changes can see it
+    with pytest.raises(ConformanceError) as err:
+        check_requirements(_spec(NeedsLiftLikeStairs, 3))
+    assert "action 'ask_walk_fast' (C(a) = ('walk_fast',)) depends on" in str(err.value)
+
+
 def test_the_message_shows_both_outcome_distributions():
     with pytest.raises(ConformanceError) as err:
         check_requirements(_spec(NeedsLiftToo))
@@ -142,7 +163,18 @@ def test_the_pairs_differ_only_outside_c_of_a():
         for a in range(task.action_space.n):  # always: all present, and C(a) kept alone
             keep = sum(1 << j for j in np.flatnonzero(task.requirement_matrix[a]))
             assert any(p == (a, full, keep) or p == (a, keep, full) for p in pairs), a
-    assert len(requirement_pairs(_make(ErrandsTask, 3, SPEC.params()))) == 4 * 4
+    # k = 3: 4 actions, each with 4 pairs flipping everything outside C(a), and every
+    # person against each one-capability change outside C(a): do_it_myself 3 x 4, each ask
+    # 2 x 4 (the pairs that join every two persons agreeing on C(a))
+    small = requirement_pairs(_make(ErrandsTask, 3, SPEC.params()))
+    assert len(small) == 4 * 4 + 3 * 4 + 3 * 2 * 4
+    for a in range(4):
+        keep = sum(1 << j for j in np.flatnonzero(
+            _make(ErrandsTask, 3, SPEC.params()).requirement_matrix[a]))
+        for c in range(8):
+            for j in range(3):
+                if not keep >> j & 1:
+                    assert (a, min(c, c ^ 1 << j), max(c, c ^ 1 << j)) in small
 
 
 @pytest.mark.parametrize("name", get_registry().names("task"))
