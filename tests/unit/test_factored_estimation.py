@@ -279,3 +279,15 @@ def test_factor_scopes_accept_numpy_integers_and_constants_are_dropped():
     assert got[0][0] == (1, 2) and type(got[0][0][0]) is int and len(got) == 1
     with pytest.raises(EvidenceError, match="empty scope and -inf"):
         check_factors([((), np.array([-np.inf]))], 3, "src")
+
+
+def test_the_lock_step_engine_is_refused_a_designed_bank():
+    from capframe.lockstep.run import engine_problems
+
+    data = {"task": {"name": "navigation"}, "experiment": {"engine": "lockstep"},
+            "pretrain": {"combinations": "designed"}}
+    cfg = config_from_mapping(data)
+    task = cfg.task.spec.factory(cfg.task.params)
+    assert any("designed bank" in p for p in engine_problems(cfg, task))
+    cfg = config_from_mapping({**data, "pretrain": {"combinations": "all"}})
+    assert not any("designed bank" in p for p in engine_problems(cfg, task))
