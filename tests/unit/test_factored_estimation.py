@@ -285,7 +285,7 @@ def test_the_lock_step_engine_is_refused_a_designed_bank():
     from capframe.lockstep.run import engine_problems
 
     data = {"task": {"name": "navigation"}, "experiment": {"engine": "lockstep"},
-            "pretrain": {"combinations": "designed"}}
+            "pretrain": {"combinations": "designed"}, "evidence": [{"name": "outcome"}]}
     cfg = config_from_mapping(data)
     task = cfg.task.spec.factory(cfg.task.params)
     assert any("designed bank" in p for p in engine_problems(cfg, task))
