@@ -117,6 +117,7 @@ class PolicyBank:
     def visits(self) -> np.ndarray | None:
         """``(2**k, n_states)`` pre-training update counts per state, when every policy
         records them (``.visits``), else ``None``."""
+        self._complete("every combination's visit counts")
         if all(hasattr(p, "visits") for p in self.policies):
             return np.array([p.visits for p in self.policies])
         return None

@@ -151,8 +151,9 @@ def test_a_designed_bank_advises_with_the_nearest_policy_and_round_trips(tmp_pat
     # with fewer capabilities
     assert bank.policy_of(0b001) is policies[combos.index(0)]
     assert bank.policy_of(0b100) is policies[combos.index(0)]
-    with pytest.raises(ValueError, match="designed"):
-        bank.tabular
+    for what in ("tabular", "visits"):
+        with pytest.raises(ValueError, match="designed"):
+            getattr(bank, what)
     path = bank.save(tmp_path / "bank.npz")
     back = PolicyBank.load(path, space, task.action_names, learner, combinations=combos)
     assert back.combinations == combos
