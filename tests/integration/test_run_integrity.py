@@ -195,13 +195,15 @@ def test_sigterm_stops_a_compiled_lock_step_run_cleanly(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "capframe.cli", "run", str(config),
                              "--out", str(out), "--no-plots"], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    for _ in range(2400):  # until the online phase has begun (the bank is saved first)
-        if (out / "bank.npz").exists():
+    head = []  # until the run has started its trials ("running N of N jobs", after the
+    for line in proc.stderr:  # bank and the run folder's start; however loaded the machine)
+        head.append(line)
+        if line.startswith("running "):
             break
-        time.sleep(0.05)
     time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    _, rest = proc.communicate(timeout=60)
+    err = "".join(head) + rest
     assert proc.returncode == 128 + signal.SIGTERM, err
     lines = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
