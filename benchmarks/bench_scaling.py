@@ -13,19 +13,12 @@ Run: ``python benchmarks/bench_scaling.py`` (about 3 min on 2 cores).
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import runpy
 import statistics
 import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _scaling():
-    spec = importlib.util.spec_from_file_location("_scaling", ROOT / "experiments/scaling.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main(argv=None) -> None:
@@ -36,7 +29,7 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=4)
     ap.add_argument("--episodes", type=int, default=600)
     args = ap.parse_args(argv)
-    scaling = _scaling()
+    run_one = runpy.run_path(str(ROOT / "experiments/scaling.py"))["run_one"]
     walls: dict[int, list[float]] = {k: [] for k in args.ks}
     print("| repeat | " + " | ".join(f"k = {k} wall s" for k in args.ks) + " | ratio |")
     print("|---|---|---|---|")
@@ -46,7 +39,7 @@ def main(argv=None) -> None:
                 agents=["rlc", "rlc-kexp"], seed=0, trials=args.trials,
                 episodes=args.episodes, persons=args.persons, workers=0,
                 pretrain_episodes=1500, out=tmp, pair_kinds=0, max_block=0)
-            got = [scaling.run_one(k, "factored", run_args, None)["wall_s"] for k in args.ks]
+            got = [run_one(k, "factored", run_args, None)["wall_s"] for k in args.ks]
         for k, w in zip(args.ks, got):
             walls[k].append(w)
         print(f"| {r + 1} | {got[0]} | {got[1]} | {got[1] / got[0]:.2f} |")

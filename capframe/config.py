@@ -316,12 +316,14 @@ def config_from_mapping(data: Mapping[str, Any], registry: Registry | None = Non
                        "capability_model", "joint", problems)
     evidence = _evidence(registry, data.get("evidence", recommended_evidence()), experiment,
                          problems)
-    if task is not None and experiment is not None:
-        problems.extend(combination_problems(task, experiment))
+    probe = task.spec.factory(task.params) if task is not None else None  # one instance
+    if probe is not None and experiment is not None:
+        problems.extend(combination_problems(probe.capability_space, experiment))
     person = _person(data.get("person"), task, experiment, problems)
-    if task is not None:
-        problems.extend(evidence_problems(evidence, task, learner))
-        problems.extend(scale_problems(task, model, evidence, experiment, pretrain, learner))
+    if probe is not None:
+        problems.extend(evidence_problems(evidence, probe))
+        problems.extend(scale_problems(probe, task.name, model, evidence, experiment, pretrain,
+                                       learner))
     if problems:
         raise ConfigError(problems, source=source or None)
     return ExperimentConfig(seed=seed, experiment=experiment, agent=agent, pretrain=pretrain,

@@ -17,8 +17,7 @@ EVERY_PERSON_LIMIT = 4096
 """``experiment.persons = 0`` runs every combination: refused beyond this many."""
 
 
-def combination_problems(task, experiment) -> list[str]:
-    space = task.spec.factory(task.params).capability_space
+def combination_problems(space, experiment) -> list[str]:
     problems = []
     valid = ", ".join(space.combination_names) if space.k <= 6 else \
         f"capability names joined by '+' (or 'none') from {', '.join(space.names)}"
@@ -32,29 +31,27 @@ def combination_problems(task, experiment) -> list[str]:
     return problems
 
 
-def evidence_problems(evidence, task, learner) -> list[str]:
-    """What a source needs of the task, checked before anything runs: a source with
-    ``config_problems(task)`` lists what the task lacks (e.g. a transition model)."""
+def evidence_problems(evidence, probe) -> list[str]:
+    """What a source needs of the task (``probe``, an instance), checked before anything
+    runs: a source with ``config_problems(task)`` lists what the task lacks (e.g. a
+    transition model)."""
     problems = []
-    probe = None
     for i, c in enumerate(evidence):
         if not c.enabled:
             continue
         check = getattr(c.spec.params, "config_problems", None)
         if check is None:
             continue
-        if probe is None:
-            probe = task.spec.factory(task.params)
         problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in check(c.params, probe))
     return problems
 
 
-def scale_problems(task, model, evidence, experiment, pretrain, learner=None) -> list[str]:
+def scale_problems(probe, task_name: str, model, evidence, experiment, pretrain,
+                   learner=None) -> list[str]:
     """Whether the capability model, the evidence, the bank and the persons fit ``k``: the
     model's own ``config_problems(task)`` (the exact joint beyond its ``k``), sources that
     enumerate ``2**k`` combinations under a factored model at large ``k``, a source that
     needs a policy per combination with a designed bank, and the number of persons."""
-    probe = task.spec.factory(task.params)
     space = probe.capability_space
     k, problems = space.k, []
     check = getattr(model.spec.params, "config_problems", None) if model is not None else None
@@ -71,7 +68,7 @@ def scale_problems(task, model, evidence, experiment, pretrain, learner=None) ->
     designed = own_bank is None and pretrain is not None and \
         bank_combinations(pretrain.combinations, space, probe.requirement_matrix) is not None
     if factored and k > DENSE_LIMIT and not getattr(probe, "has_factored_outcomes", False):
-        problems.append(f"task {task.name!r} does not declare has_factored_outcomes, so what "
+        problems.append(f"task {task_name!r} does not declare has_factored_outcomes, so what "
                         f"follows an action may depend on all {k} capabilities and no "
                         "evidence factors over C(a) alone; the factored model needs that at "
                         f"k > {DENSE_LIMIT} (docs/plugins.md: the task kit checks it)")

@@ -166,9 +166,9 @@ class OutcomeEvidence(EvidenceSource):
         tables = self.params.tables
         designed = getattr(context.bank, "combinations", None) is not None and \
             self._model_kind(context) == "counts"  # counts of the designed persons only
-        if designed and self.params.designed_bank_problems(context.task):
-            raise ConfigError(f"evidence 'outcome': "
-                              f"{self.params.designed_bank_problems(context.task)[0]}")
+        refused = self.params.designed_bank_problems(context.task) if designed else []
+        if refused:
+            raise ConfigError(f"evidence 'outcome': {refused[0]}")
         if tables == "pattern" or (tables == "auto" and (
                 getattr(context, "factored", False) or designed)):
             from capframe_plugins.evidence.outcome_factored import pattern_table

@@ -2,25 +2,19 @@
 joint fed the same factors giving the same runs (docs/scaling.md)."""
 
 import csv
-import importlib.util
+import runpy
 import json
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("_scaling", ROOT / "experiments/scaling.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_the_scaling_experiment_at_small_size(tmp_path, capsys):
     out = tmp_path / "scaling"
-    _script().main(["--ks", "4", "21", "--exact-up-to", "4", "--persons", "3", "--trials", "1",
-                    "--episodes", "60", "--pretrain-episodes", "50", "--agents", "rlc",
-                    "--out", str(out)])
+    main = runpy.run_path(str(ROOT / "experiments/scaling.py"))["main"]
+    main(["--ks", "4", "21", "--exact-up-to", "4", "--persons", "3", "--trials", "1",
+          "--episodes", "60", "--pretrain-episodes", "50", "--agents", "rlc",
+          "--out", str(out)])
     rows = json.loads((out / "scaling.json").read_text())
     assert [(r["k"], r["model"]) for r in rows] == [(4, "factored"), (4, "joint"),
                                                      (21, "factored")]
