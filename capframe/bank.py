@@ -130,6 +130,20 @@ class PolicyBank:
             return table[:, np.asarray(observations, dtype=np.intp)]
         return np.stack([p.batch_action_values(observations) for p in self.policies])
 
+    def values_of(self, combinations: Sequence[int], observations: Sequence) -> np.ndarray:
+        """``(len(combinations), len(observations), n_actions)`` pre-trained action values of
+        a few combinations (:meth:`policy_of`: a designed bank's nearest policy)."""
+        out = []
+        for c in combinations:
+            p = self.policy_of(int(c))
+            key = ("values_of", id(p))  # a bank's policies never change
+            table = self.cache.get(key)
+            if table is None and hasattr(p, "table"):
+                table = self.cache[key] = p.table
+            out.append(np.asarray(p.batch_action_values(observations), dtype=np.float64)
+                       if table is None else table[np.asarray(observations, dtype=np.intp)])
+        return np.stack(out)
+
     def greedy_action(self, combination: int, observation, enabled=None) -> int:
         """``argmax_a q*(s, a | c)`` among enabled actions (paper Alg. 2, line 6)."""
         return self.policy_of(combination).greedy_action(observation, enabled)

@@ -75,19 +75,20 @@ def scale_problems(probe, task_name: str, model, evidence, experiment, pretrain,
     for i, c in enumerate(evidence):
         if not c.enabled:
             continue
-        if factored and k > DENSE_LIMIT and not (isinstance(c.spec.factory, type) and gives_factors(c.spec.factory)):
+        if factored and k > DENSE_LIMIT and not (isinstance(c.spec.factory, type) and gives_factors(c.spec.factory) and getattr(c.params, "gives_factors", True)):
             problems.append(f"evidence[{i}] ({c.name}): scores all 2**{k} combinations; the "
                             f"factored model takes such a source up to k = {DENSE_LIMIT}. "
                             "Use sources that give factors over C(a), such as \"outcome\"")
         bank_check = getattr(c.params, "designed_bank_problems", None)
         if designed and bank_check is not None:
             problems.extend(f"evidence[{i}] ({c.name}): {p}" for p in bank_check(probe))
-        if designed and getattr(c.spec.params, "needs_every_policy", False):
+        if designed and needs_every_policy(c):
             problems.append(
                 f"evidence[{i}] ({c.name}): scores every combination's pre-trained policy, "
                 f"and this bank is designed (pretrain.combinations = "
                 f"{pretrain.combinations!r} at k = {k}: policies for the persons that cover "
-                "each action's requirements, not all 2**k). Leave the source out, or set "
+                "each action's requirements, not all 2**k). Set combinations = \"local\" "
+                "on the source (k + 1 policies per batch), leave it out, or set "
                 f"pretrain.combinations = \"all\" (k <= {MAX_EXACT_CAPABILITIES})")
     if own_bank is None and pretrain is not None and pretrain.combinations == "all" and \
             k > MAX_EXACT_CAPABILITIES:
@@ -95,6 +96,16 @@ def scale_problems(probe, task_name: str, model, evidence, experiment, pretrain,
                         "\"designed\" (or \"auto\")")
     problems.extend(_person_problems(experiment, space))
     return problems
+
+
+def needs_every_policy(evidence) -> bool:
+    """Whether a config's ``[[evidence]]`` entry scores every combination's policy: its
+    parameters' ``needs_every_policy`` (an attribute or a property of the instance)."""
+    params = getattr(evidence, "params", None)
+    value = getattr(params, "needs_every_policy", None) if params is not None else None
+    if value is None:  # an entry without parsed parameters: its class's attribute
+        value = getattr(evidence.spec.params, "needs_every_policy", False)
+    return value if isinstance(value, bool) else True
 
 
 def _person_problems(experiment, space) -> list[str]:

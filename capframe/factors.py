@@ -117,9 +117,14 @@ def with_pattern(scope: Sequence[int], pattern: int, k: int) -> int:
 
 def gives_factors(source) -> bool:
     """Whether ``source`` (an evidence source or its class) overrides
-    :meth:`~capframe.interfaces.EvidenceSource.log_likelihood_factors`."""
+    :meth:`~capframe.interfaces.EvidenceSource.log_likelihood_factors`, and, for an
+    instance whose factors depend on its parameters, says so with a bool attribute
+    ``gives_factors`` (the policy source: ``combinations = "local"`` only)."""
     from capframe.interfaces import EvidenceSource
 
     cls = source if isinstance(source, type) else type(source)
     method = getattr(cls, "log_likelihood_factors", None)
-    return method is not None and method is not EvidenceSource.log_likelihood_factors
+    if method is None or method is EvidenceSource.log_likelihood_factors:
+        return False
+    declared = getattr(source, "gives_factors", True)  # on a class: the property itself
+    return declared if isinstance(declared, bool) else True

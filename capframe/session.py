@@ -304,7 +304,8 @@ class Session:
                             truncated=np.array(self._truncated, dtype=bool))
         batch = EvidenceBatch(self._obs, np.array(self._actions, dtype=np.intp),
                               self._mask_rows(), self.n_evidence - self._pending_greedy,
-                              self._extras, exploratory=explored, **outcomes)
+                              self._extras, exploratory=explored, marginals=self._marginals,
+                              **outcomes)
         self._clear_pending()
         if self.factored:
             self._flush_factored(batch)

@@ -53,11 +53,16 @@ class EvidenceBatch:
     exploratory: np.ndarray | None = None
     """Bool per step: chosen by exploration (random, advice or a probe of a masked action),
     not by the learner's greedy choice. ``None``: every step is non-exploratory."""
+    marginals: np.ndarray | None = None
+    """The belief the batch is scored against: ``P(c_j = 1)`` for each capability before
+    this batch's update (read-only; a :class:`~capframe.Session` sets it). For a source
+    that scores the hypotheses near the current estimate only (the policy source's
+    ``combinations = "local"``). ``None`` in a batch built by hand without it."""
 
     @classmethod
     def of(cls, observations, actions, enabled, step: int = 0, extras=(), *,
            next_observations=(), rewards=None, terminated=None, truncated=None,
-           exploratory=None) -> "EvidenceBatch":
+           exploratory=None, marginals=None) -> "EvidenceBatch":
         actions = np.asarray(actions, dtype=np.intp)
         enabled = np.asarray(enabled, dtype=bool)
         n = len(actions)
@@ -80,8 +85,10 @@ class EvidenceBatch:
         if len(next_observations) not in (0, n):
             raise ValueError(f"an evidence batch of {n} steps needs {n} next observations "
                              f"(or none), got {len(next_observations)}")
+        if marginals is not None:
+            marginals = np.asarray(marginals, dtype=np.float64)
         return cls(tuple(observations), actions, enabled, int(step), tuple(extras),
-                   tuple(next_observations), **arrays)
+                   tuple(next_observations), **arrays, marginals=marginals)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -111,7 +118,8 @@ class EvidenceBatch:
         return EvidenceBatch(pick(self.observations), self.actions[keep], self.enabled[keep],
                              self.step, pick(self.extras), pick(self.next_observations),
                              pick_array(self.rewards), pick_array(self.terminated),
-                             pick_array(self.truncated), pick_array(self.exploratory))
+                             pick_array(self.truncated), pick_array(self.exploratory),
+                             self.marginals)
 
 
 @attrs.frozen

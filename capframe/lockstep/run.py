@@ -46,20 +46,7 @@ def engine_problems(cfg, task) -> list[str]:
     validity = validity_problem(task, cfg.task.name, numpy_only=dqn)  # compiled: models it
     if validity:
         problems.append(validity)
-    for ev in cfg.evidence:
-        if not ev.enabled:
-            continue
-        p = ev.params
-        if ev.name == "policy":
-            if (p.repeats, p.variant) not in _POLICY_COVERED or p.min_state_visits:
-                problems.append(
-                    f"evidence 'policy' with repeats = {p.repeats!r}, variant = "
-                    f"{p.variant!r}, min_state_visits = {p.min_state_visits}: covered are "
-                    "repeats every with variant paper, and repeats learned with variant "
-                    "paper or masked-combination, min_state_visits 0")
-        elif ev.name != "outcome":
-            problems.append(f"evidence {ev.name!r}: the lock-step engine has the outcome "
-                            "and policy sources only")
+    problems += _evidence_problems(cfg)
     from capframe.bank import bank_combinations
 
     if bank_combinations(cfg.pretrain.combinations, task.capability_space,
@@ -82,6 +69,29 @@ def engine_problems(cfg, task) -> list[str]:
         problems.append("[person] changes are not in the lock-step engine")
     if cfg.experiment.record_contributions:
         problems.append("experiment.record_contributions is not in the lock-step engine")
+    return problems
+
+
+def _evidence_problems(cfg) -> list[str]:
+    """What of the config's evidence sources the lock-step engine lacks."""
+    problems = []
+    for ev in cfg.evidence:
+        if not ev.enabled:
+            continue
+        p = ev.params
+        if ev.name == "policy":
+            if getattr(p, "combinations", "all") != "all":
+                problems.append(f"evidence 'policy' with combinations = {p.combinations!r}: "
+                                "the lock-step engine scores every combination's policy")
+            elif (p.repeats, p.variant) not in _POLICY_COVERED or p.min_state_visits:
+                problems.append(
+                    f"evidence 'policy' with repeats = {p.repeats!r}, variant = "
+                    f"{p.variant!r}, min_state_visits = {p.min_state_visits}: covered are "
+                    "repeats every with variant paper, and repeats learned with variant "
+                    "paper or masked-combination, min_state_visits 0")
+        elif ev.name != "outcome":
+            problems.append(f"evidence {ev.name!r}: the lock-step engine has the outcome "
+                            "and policy sources only")
     return problems
 
 

@@ -46,18 +46,19 @@ import capframe
 from capframe.errors import ConfigError
 from capframe.interfaces import EvidenceBatch, EvidenceSource
 from capframe.registry import ComponentSpec
+from capframe.factors import expand
 from capframe.validators import non_negative, one_of, open_unit_interval, positive
+from capframe_plugins.evidence.policy_local import AROUND, local_factors
 
 LIKELIHOODS = ("boltzmann", "epsilon-greedy")
 VARIANTS = ("paper", "renormalised", "masked-combination")
 REPEATS = ("every", "once", "learned")
+COMBINATIONS = ("all", "local")
 
 
 @attrs.frozen(init=False)
 class PolicyEvidenceParams:
     """Likelihood model of the pre-trained policies."""
-
-    needs_every_policy = True  # a class attribute: refused with a designed bank
 
     renamed_keys = {"epsilon": "mixture"}
     """Old config keys, still accepted: ``epsilon`` clashed with the agent's exploration."""
@@ -94,6 +95,35 @@ class PolicyEvidenceParams:
     does; other banks are refused with a ConfigError); elsewhere the pre-trained
     values are partly initial values, and their Boltzmann policy is confidently arbitrary.
     0 (default, the paper) scores every pair."""
+    combinations: str = attrs.field(default="all", validator=one_of(COMBINATIONS))
+    """Whose policies are scored. ``all`` (default, the paper): every combination's, a
+    vector over ``2**k`` (up to k = 20, and a bank with a policy per combination). ``local``:
+    ``k + 1`` of them, a reference combination and its ``k`` one-capability flips, given as
+    ``k`` one-capability factors, at any ``k`` and with any bank
+    (:mod:`capframe_plugins.evidence.policy_local`: a coordinate-wise approximation)."""
+    around: str = attrs.field(default="auto", validator=one_of(AROUND))
+    """``combinations = "local"`` only: the reference. ``map``: the current estimate (each
+    capability present where its marginal is above 0.5); ``all-present``: every capability
+    present; ``auto``: ``map`` with a bank that has every combination's policy,
+    ``all-present`` with a designed bank."""
+
+    def __attrs_post_init__(self):
+        if self.combinations == "all" and self.around != "auto":
+            raise ValueError(f"around = {self.around!r} is read with combinations = "
+                             "\"local\" only")
+        if self.combinations == "local" and self.min_state_visits:
+            raise ValueError("min_state_visits needs every combination's visit counts: give "
+                             "it with combinations = \"all\", not \"local\"")
+
+    @property
+    def needs_every_policy(self) -> bool:
+        """Whether every combination's policy is scored (refused with a designed bank)."""
+        return self.combinations == "all"
+
+    @property
+    def gives_factors(self) -> bool:
+        """Whether the source gives factors (:mod:`capframe.factors`): ``local`` only."""
+        return self.combinations == "local"
 
 
     def __init__(self, *args, epsilon: float | None = None, **kwargs):
@@ -130,6 +160,15 @@ def policy_log_probs(q: np.ndarray, enabled: np.ndarray | None, p: PolicyEvidenc
     probs = (1.0 - p.mixture) * core + p.mixture / n
     with np.errstate(divide="ignore"):
         return np.where(enabled, np.log(probs), -np.inf)
+
+
+def preference_log_probs(q_chosen: np.ndarray, q_inherited: np.ndarray,
+                         p: PolicyEvidenceParams) -> np.ndarray:
+    """``repeats = learned``: ``log P(a over a0 | s, c) = log((1 - mixture) sigmoid((Q*(s, a |
+    c) - Q*(s, a0 | c)) / temperature) + mixture / 2)``, elementwise."""
+    diff = (q_chosen - q_inherited) / p.temperature
+    sigmoid = 0.5 * (1.0 + np.tanh(0.5 * diff))  # 1 / (1 + exp(-diff)), no overflow
+    return np.log((1.0 - p.mixture) * sigmoid + p.mixture / 2.0)
 
 
 class PolicyEvidence(EvidenceSource):
@@ -203,11 +242,10 @@ class PolicyEvidence(EvidenceSource):
         blocked = req.any(axis=0) & ~(req & mask[:, None]).any(axis=0)
         return sum(1 << j for j, b in enumerate(blocked) if not b)
 
-    def _learned(self, batch: EvidenceBatch) -> np.ndarray:
-        """``repeats = learned`` (see :class:`PolicyEvidenceParams`)."""
+    def _learned_rows(self, batch: EvidenceBatch) -> tuple[list[int], list[int]]:
+        """``repeats = learned``: the pairs that count (a learned choice, once per change)
+        and the initial policy's choice in each."""
         init = self.context.initial_policy
-        bank = self.context.bank
-        n_comb = bank.space.n_combinations
         if init is None:
             raise ConfigError("policy evidence repeats = \"learned\" needs the learner's "
                               "initial policy (EvidenceContext.initial_policy; "
@@ -220,16 +258,20 @@ class PolicyEvidence(EvidenceSource):
             if a0 != a:
                 rows.append(i)
                 refs.append(a0)
+        return rows, refs
+
+    def _learned(self, batch: EvidenceBatch) -> np.ndarray:
+        """``repeats = learned`` (see :class:`PolicyEvidenceParams`)."""
+        bank = self.context.bank
+        n_comb = bank.space.n_combinations
+        rows, refs = self._learned_rows(batch)
         if not rows:
             return np.zeros(n_comb)
         obs = [batch.observations[i] for i in rows]
         q = bank.values(obs)  # (C, r, A)
         r = np.arange(len(rows))
         acts = batch.actions[rows]
-        diff = (q[:, r, acts] - q[:, r, np.array(refs)]) / self.params.temperature
-        eps = self.params.mixture
-        sigmoid = 0.5 * (1.0 + np.tanh(0.5 * diff))  # 1 / (1 + exp(-diff)), no overflow
-        ll = np.log((1.0 - eps) * sigmoid + eps / 2.0)  # (C, r)
+        ll = preference_log_probs(q[:, r, acts], q[:, r, np.array(refs)], self.params)
         if self.params.variant == "masked-combination":
             avail = np.array([self._available(batch.enabled[i]) for i in rows])
             idx = np.arange(n_comb)[:, None] & avail[None, :]
@@ -243,8 +285,23 @@ class PolicyEvidence(EvidenceSource):
 
         return PolicyArrays(self, bank, initial_table, requirements, runs, n_states)
 
+    @property
+    def gives_factors(self) -> bool:
+        """``combinations = "local"``: the session asks for :meth:`log_likelihood_factors`;
+        ``all``: for the dense vector, as before factors existed."""
+        return self.params.gives_factors
+
+    def log_likelihood_factors(self, batch: EvidenceBatch) -> list:
+        """``combinations = "local"``: ``k`` one-capability factors around a reference
+        combination (:func:`~capframe_plugins.evidence.policy_local.local_factors`)."""
+        if not self.params.gives_factors:
+            raise NotImplementedError("combinations = \"all\" gives the dense vector")
+        return local_factors(self, batch)
+
     def log_likelihood(self, batch: EvidenceBatch) -> np.ndarray:
         p = self.params
+        if p.gives_factors:  # local factors, expanded for a dense capability model
+            return expand(local_factors(self, batch), self.context.capability_space.k)
         if p.repeats == "learned":
             return self._learned(batch)
         if p.repeats == "once":

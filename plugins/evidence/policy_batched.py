@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capframe_plugins.evidence.policy import policy_log_probs
+from capframe_plugins.evidence.policy import policy_log_probs, preference_log_probs
 
 
 class PolicyArrays:
@@ -37,9 +37,7 @@ class PolicyArrays:
         if not len(use):
             return out
         su, au, a0u = s[use], a[use], a0[use]
-        diff = (self.q[:, su, au] - self.q[:, su, a0u]) / self.p.temperature
-        sigmoid = 0.5 * (1.0 + np.tanh(0.5 * diff))
-        ll = np.log((1.0 - self.p.mixture) * sigmoid + self.p.mixture / 2.0)  # (C, u)
+        ll = preference_log_probs(self.q[:, su, au], self.q[:, su, a0u], self.p)  # (C, u)
         if self.variant == "masked-combination":
             en = enabled[use]
             blocked = self.req.any(axis=0) & ~(self.req[None] & en[:, :, None]).any(axis=1)

@@ -37,6 +37,7 @@ import numpy as np
 
 from capframe.bank import PolicyBank, add_outcomes, read_outcomes
 from capframe.checkpoint import load_arrays, save_arrays
+from capframe.config_checks import needs_every_policy
 from capframe.errors import CheckpointError, ConfigError
 from capframe.outcomes import OutcomeCounts, RecordingTask
 
@@ -48,6 +49,7 @@ from .slots import (
     VALUES_LIMIT,
     SlotRows,
     code_rows,
+    coded_values,
     combination_code,
     seen_summary,
 )
@@ -269,6 +271,18 @@ class ConditionedBank(PolicyBank):
         idx = (np.arange(slots)[:, None] * self.n_states + obs[None, :]).ravel()
         return self.master.batch_action_values(idx).reshape(slots, len(obs), self.n_actions)
 
+    def values_of(self, combinations: Sequence[int], observations: Sequence) -> np.ndarray:
+        """A few combinations' action values, one forward pass of ``Q(s, c)`` at any ``k``
+        (the policy source's ``combinations = "local"``)."""
+        obs = np.asarray(observations, dtype=np.intp)
+        combos = np.array([int(c) for c in combinations], dtype=np.intp)
+        if not self.slotted:
+            idx = (combos[:, None] * self.n_states + obs[None, :]).ravel()
+            return self.master.batch_action_values(idx).reshape(len(combos), len(obs),
+                                                                  self.n_actions)
+        return coded_values(self.master.net.layers, self.master._row_source.base, combos,
+                            obs, self.master.device)
+
     def save(self, path: str | Path) -> Path:
         meta = dict(self.meta)
         meta.update(capabilities=list(self.space.names), actions=list(self.action_names),
@@ -385,11 +399,12 @@ class ConditionedBankBuilder:
         n, k, problems = space.n_combinations, space.k, []
         if n > VALUES_LIMIT:
             for i, c in enumerate(cfg.evidence):
-                if c.enabled and getattr(c.spec.params, "needs_every_policy", False):
+                if c.enabled and needs_every_policy(c):
                     problems.append(
                         f"evidence[{i}] ({c.name}): scores every combination's policy, and "
                         f"dqn-conditioned answers every combination at once only up to "
-                        f"{VALUES_LIMIT} (2**{k} = {n:,} at k = {k}); leave the source out")
+                        f"{VALUES_LIMIT} (2**{k} = {n:,} at k = {k}); set combinations = "
+                        "\"local\" on it, or leave it out")
         if not cfg.pretrain.random_episodes and cfg.pretrain.episodes * n > \
                 PRETRAIN_EPISODE_LIMIT:
             problems.append(f"pretrain: episodes * 2**{k} = {cfg.pretrain.episodes * n:,} "

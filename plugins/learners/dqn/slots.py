@@ -83,3 +83,23 @@ class SlotRows:
         n = self.n
         return torch.cat((self._F[idx % n],
                           self._codes[torch.div(idx, n, rounding_mode="floor")]), 1)
+
+
+def coded_values(layers, base: np.ndarray, combinations, observations, device) -> np.ndarray:
+    """``(len(combinations), len(observations), n_actions)`` float64: ``Q(s, c)`` of the
+    network ``layers`` for every pair of a combination's code and a state, one forward pass
+    over the rows ``[base[s], code(c)]`` (``base``: the ``(n, d)`` state features)."""
+    import torch
+
+    from .network import forward
+
+    obs = np.asarray(observations, dtype=np.intp)
+    k = layers[0][0].shape[0] - base.shape[1]
+    codes = np.stack([combination_code(c, k) for c in combinations])  # (m, k)
+    m, r = len(codes), len(obs)
+    x = np.concatenate([np.broadcast_to(base[obs], (m, r, base.shape[1])),
+                        np.broadcast_to(codes[:, None, :], (m, r, k))], axis=2)
+    table = torch.from_numpy(np.ascontiguousarray(x.reshape(m * r, -1), dtype=np.float32))
+    with torch.no_grad():
+        q = forward(layers, table.to(device), torch.arange(m * r, device=device))
+    return q.cpu().numpy().astype(np.float64).reshape(m, r, -1)
