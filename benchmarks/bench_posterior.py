@@ -9,11 +9,14 @@ shared and noisy; more repeats at small k). The evidence alternates ``+v, -v`` o
 random vectors (normal, sd 2), so the posterior stays away from degenerate concentration
 (whose underflowing ``exp`` is slow for both implementations) and every repeat does the
 same work. Rows for ``change_rate = 0`` (exact Bayes, the paper configs) and ``1e-4`` (the
-plugin's default). k > 16 (beyond what ``CapabilitySpace`` allows) uses a stand-in space
-with the same ``k``, ``n_combinations`` and ``bits``. Peak memory: ``tracemalloc`` over construction and one update.
+plugin's default); the exact joint stops at k = 16 (beyond it: the factored model,
+``benchmarks/bench_factored.py``). Peak memory: ``tracemalloc`` over construction and one
+update.
 
-    python benchmarks/bench_posterior.py            # k = 2 .. 20, peak memory at k = 20
-    python benchmarks/bench_posterior.py --k24      # also peak memory at k = 24 (~1 GB)
+Where numba is installed, the ``numpy`` column is the current code with its compiled kernels
+switched off (``COMPILED_K = 0``), so the kernels' gain is read off one run.
+
+    python benchmarks/bench_posterior.py            # k = 2 .. 16, peak memory at k = 16
     python benchmarks/bench_posterior.py --baseline 0ad2ec4 --ks 8,16   # against another commit
 """
 
@@ -39,7 +42,19 @@ TARGETS_US = {8: 10.0, 16: 1000.0}
 sys.path.insert(0, str(ROOT))
 
 from capframe.capabilities import CapabilitySpace  # noqa: E402
+from capframe_plugins.models import joint_dense  # noqa: E402
 from capframe_plugins.models.joint import JointCapabilityModel as New  # noqa: E402
+
+
+class NumpyOnly(New):
+    """The current model with the compiled kernels switched off."""
+
+    def __init__(self, *args, **kwargs):
+        kept, joint_dense.COMPILED_K = joint_dense.COMPILED_K, 0
+        try:
+            super().__init__(*args, **kwargs)
+        finally:
+            joint_dense.COMPILED_K = kept
 
 
 def _old_class(rev: str = BASELINE):
@@ -53,33 +68,12 @@ def _old_class(rev: str = BASELINE):
     return mod.JointCapabilityModel
 
 
-class _WideSpace:
-    """A stand-in for :class:`CapabilitySpace` beyond its k <= 16 limit (what the models
-    read: ``k``, ``n_combinations``, ``bits``), for timing and memory only."""
-
-    def __init__(self, k: int):
-        self.k, self.n_combinations = k, 1 << k
-        self.names = tuple(f"c{j}" for j in range(k))
-
-    @property
-    def bits(self) -> np.ndarray:
-        idx = np.arange(self.n_combinations)[:, None]
-        return ((idx >> np.arange(self.k)[None, :]) & 1).astype(np.float64)
-
-    def independent_log_prior(self, p: float) -> np.ndarray:
-        idx = np.arange(self.n_combinations)
-        out = np.zeros(self.n_combinations)
-        for j in range(self.k):
-            out += np.where(idx >> j & 1, np.log(p), np.log1p(-p))
-        return out
-
-
 def _space(k: int):
-    return CapabilitySpace(tuple(f"c{j}" for j in range(k))) if k <= 16 else _WideSpace(k)
+    return CapabilitySpace(tuple(f"c{j}" for j in range(k)))
 
 
 def _repeats(k: int) -> int:
-    return {2: 20000, 4: 20000, 8: 10000, 12: 1000, 16: 60, 20: 6}.get(k, 100)
+    return {2: 20000, 4: 20000, 8: 10000, 12: 1000, 16: 60}.get(k, 100)
 
 
 def _time(cls, k: int, change_rate: float, repeats: int) -> float:
@@ -114,22 +108,25 @@ def _peak_mb(cls, k: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--k24", action="store_true", help="also peak memory at k = 24")
-    ap.add_argument("--ks", default="2,4,8,12,16,20")
+    ap.add_argument("--ks", default="2,4,8,12,16")
     ap.add_argument("--baseline", default=BASELINE, help="the commit to compare against")
     args = ap.parse_args()
     old = _old_class(args.baseline)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"numpy {np.__version__}, python {platform.python_version()}")
     print(f"update + marginals, min over repeats, microseconds (before: {args.baseline})")
-    print(f"{'k':>3} {'change_rate':>11} {'repeats':>8} {'before':>11} {'now':>10} {'ratio':>7}")
+    compiled = joint_dense._kernels() is not None
+    print(f"numba kernels: {'up to k = %d' % joint_dense.COMPILED_K if compiled else 'absent'}")
+    print(f"{'k':>3} {'change_rate':>11} {'repeats':>8} {'before':>11} {'numpy':>10} "
+          f"{'now':>10} {'ratio':>7}")
     now = {}
     for k in (int(x) for x in args.ks.split(",")):
         for h in (0.0, 1e-4):
             reps = _repeats(k)
             t_old = _time(old, k, h, max(2, reps // 3) if k >= 16 else reps)
+            t_np = _time(NumpyOnly, k, h, reps)
             t_new = now[k, h] = _time(New, k, h, reps)
-            print(f"{k:>3} {h:>11g} {reps:>8} {t_old:>11.1f} {t_new:>10.1f} "
+            print(f"{k:>3} {h:>11g} {reps:>8} {t_old:>11.1f} {t_np:>10.1f} {t_new:>10.1f} "
                   f"{t_old / t_new:>6.1f}x")
     for (k, h), t in now.items():
         if k in TARGETS_US:
@@ -137,10 +134,7 @@ def main() -> None:
             print(f"target k = {k}, change_rate {h:g}: <= {goal:g} µs, now {t:.1f} µs: "
                   f"{'met' if t <= goal else 'NOT met'}")
     print("peak memory (tracemalloc, construction + one update, change_rate 1e-4)")
-    print(f"  k = 20: before {_peak_mb(old, 20):.0f} MB, now {_peak_mb(New, 20):.0f} MB")
-    if args.k24:
-        print(f"  k = 24: now {_peak_mb(New, 24):.0f} MB (before: the (2**k, k) bits table "
-              f"alone is {2**24 * 24 * 8 / 2**20:.0f} MB)")
+    print(f"  k = 16: before {_peak_mb(old, 16):.0f} MB, now {_peak_mb(New, 16):.0f} MB")
 
 
 if __name__ == "__main__":

@@ -54,6 +54,21 @@ thread and never waits for an OpenBLAS worker (on a busy machine such a wait cos
 milliseconds)."""
 
 
+COMPILED_K = 9
+"""Up to this ``k``, where numba is installed, an update is one compiled call
+(:mod:`~capframe_plugins.models.joint_compiled`); chosen by ``benchmarks/bench_posterior.py``
+(beyond it numpy's vectorised ``exp`` and products over ``2**k`` entries are as fast)."""
+
+
+def _kernels():
+    """The compiled kernels, or None where numba is not installed."""
+    try:
+        from capframe_plugins.models import joint_compiled
+    except ImportError:
+        return None
+    return joint_compiled
+
+
 def _bit_table(count: int, width: int) -> np.ndarray:
     """``(count, width)`` floats: entry ``[i, j]`` is bit ``j`` of ``i``."""
     return ((np.arange(count)[:, None] >> np.arange(width)[None, :]) & 1).astype(np.float64)
@@ -117,12 +132,19 @@ class _Change:
 class DenseJoint:
     """The exact joint posterior over ``2**k`` combinations (see the module docstring)."""
 
-    def __init__(self, k: int):
+    def __init__(self, k: int, compiled: bool = True):
         n = 1 << k
         self.k, self.n, self.dims = k, n, (n,)
         self.lp, self.w, self.e, self.e2 = (np.empty(n) for _ in range(4))
-        if k <= GEMV_K:
-            self.table = np.vstack([_bit_table(n, k).T, np.ones((1, n))])  # (k + 1, n)
+        self.kernels = _kernels() if compiled and k <= COMPILED_K else None
+        """numba's one-call updates (None: the numpy path)."""
+        self.flat = k <= GEMV_K or self.kernels is not None
+        """``W`` is ``(k + 1,)``: the bit sums, then the total."""
+        self.table = None
+        if self.flat:
+            if self.kernels is None:
+                self.table = np.vstack([_bit_table(n, k).T, np.ones((1, n))])  # (k + 1, n)
+            self.fold = np.empty(max(1, n // 2))
             self.W, self.W2 = np.empty(k + 1), np.empty(k + 1)
             self.total = k
         else:
@@ -143,6 +165,15 @@ class DenseJoint:
             self.total = lo
         self.pool = None
         self.s = 1.0
+
+    def __getstate__(self) -> dict:  # a module does not pickle: the kernels are loaded again
+        return {**self.__dict__, "kernels": self.kernels is not None}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.kernels = _kernels() if state["kernels"] else None
+        if state["kernels"] and self.kernels is None:  # unpickled where numba is not
+            self.table = np.vstack([_bit_table(self.n, self.k).T, np.ones((1, self.n))])
 
     def restart(self, prior: np.ndarray, forgetting: float, change_rate: float) -> None:
         self.f, self.h = forgetting, change_rate
@@ -167,6 +198,9 @@ class DenseJoint:
             self.clip = None
             if self.linear and self.k <= CLIP_K and self.keep is None:
                 self.clip = np.full(self.n, _LIFT)
+            self.rates = np.array([[change_rate * p for p in pi],
+                                   [change_rate * (1.0 - p) for p in pi]])
+            self.kept = self.keep if self.keep is not None else np.empty(0)
 
     def _sums(self, w: np.ndarray, e: np.ndarray, W: np.ndarray) -> float:
         """``e = exp(w)``, its bit sums in ``W``; returns their total."""
@@ -174,6 +208,8 @@ class DenseJoint:
         return self._bits(e, W)
 
     def _bits(self, e: np.ndarray, W: np.ndarray) -> float:
+        if self.kernels is not None:
+            return self.kernels.bit_sums(e, W, self.k, self.fold)
         if self.table is not None:
             self.table.dot(e, out=W)
         else:
@@ -209,8 +245,17 @@ class DenseJoint:
         if self.linear:
             self._update_linear(ll)
             return
-        mx = _max(ll)
         base = self._base() if self.moves else self.lp
+        if self.kernels is not None:
+            s = self.kernels.log_update(base, ll, self.w, self.e2, self.W2, self.fold,
+                                        self.k, _LIFT)
+            if 1e-100 < s < 1e100:
+                self.lp, self.w = self.w, self.lp
+                self._commit(s)
+            else:  # above _LIFT, NaN, +inf, or a sum out of range
+                self._careful(base, ll, float(_max(ll)))
+            return
+        mx = _max(ll)
         if mx <= _LIFT:  # False for NaN and +inf too
             w, e2, W2 = self.w, self.e2, self.W2
             np.add(base, ll, out=w)
@@ -243,6 +288,9 @@ class DenseJoint:
         ``CLIP_K``, and with combinations ruled out by the prior (they have no floor), the
         maximum is checked first instead."""
         a, b = self.free
+        if self.kernels is not None:
+            self._linear_compiled(ll, a, b)
+            return
         pred = self.change.apply(self.e, a, b)
         scratch, llc = b if pred is a else a, self.llc[0]
         if self.keep is not None:
@@ -262,6 +310,18 @@ class DenseJoint:
             self._commit(s)
             return
         self._careful_linear(pred, scratch, ll)
+
+    def _linear_compiled(self, ll: np.ndarray, pred: np.ndarray, scratch: np.ndarray
+                         ) -> None:
+        """:meth:`_update_linear` as one compiled call (the same checks and outcomes)."""
+        llc = self.llc[0]
+        s = self.kernels.linear_update(self.e, ll, pred, llc, self.e2, self.W2, self.fold,
+                                       self.rates, self.kept, self.clip is not None, _LIFT)
+        if 1e-100 < s < 1e80:
+            self._hold(pred, scratch, llc, math.log(s))
+            self._commit(s)
+        else:
+            self._careful_linear(pred, scratch, ll)
 
     def _after(self, e2: np.ndarray) -> float:
         """The new ``e``'s bit sums in ``W2``; returns its total."""
@@ -332,7 +392,7 @@ class DenseJoint:
         return self.e / self.s
 
     def marginals(self) -> np.ndarray:
-        if self.table is not None:
+        if self.flat:
             return self.W[:self.k] * (1.0 / self.s)
         return np.take(self.W, self.pick) / self.s
 

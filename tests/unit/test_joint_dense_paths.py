@@ -1,7 +1,9 @@
 """The joint model's numpy paths for ``k > 6`` (:mod:`capframe_plugins.models.joint_dense`:
 the log representation, the linear one for ``change_rate > 0`` without forgetting, the
 4-bit change step and the sliced bit sums of ``k >= 15``) against exact Bayes with
-forgetting and the change step written plainly here.
+forgetting and the change step written plainly here. Every test runs twice: on the numpy
+path, and with numba's one-call kernels (:mod:`capframe_plugins.models.joint_compiled`, up
+to ``COMPILED_K``) where numba is installed.
 
 The reference works on probabilities over the combinations, one capability at a time,
 shifting by the maximum in log space the way the model's documentation states the update:
@@ -18,13 +20,25 @@ import warnings
 import hypothesis.strategies as st
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 
 from capframe.capabilities import CapabilitySpace
 from capframe.errors import EvidenceError
 from capframe_plugins.models.joint import JointCapabilityModel
 
 PROB_ATOL, LOG_ATOL = 1e-12, 1e-9
+
+
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def path(request, monkeypatch):
+    """Which implementation the dense models built in the test use."""
+    from capframe_plugins.models import joint_dense
+
+    if request.param == "compiled" and joint_dense._kernels() is None:
+        pytest.skip("numba is not installed")
+    if request.param == "numpy":
+        monkeypatch.setattr(joint_dense, "COMPILED_K", 0)
+    return request.param
 
 
 def _space(k: int) -> CapabilitySpace:
@@ -228,7 +242,8 @@ def test_long_runs_rescale_and_stay_exact():
         _agree(model, ref, f"h={h}")
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None,  # the fixture only picks the implementation
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(k=st.integers(7, 12), seed=st.integers(0, 2**32 - 1),
        forgetting=st.sampled_from([0.0, 0.0, 0.1]),
        change_rate=st.sampled_from([0.0, 1e-4, 1e-2, 0.25]),
@@ -275,3 +290,11 @@ def test_a_pickled_or_copied_model_goes_on_like_the_original(k, change_rate):
     for twin in twins:
         assert np.array_equal(twin.marginals, model.marginals)
         assert np.array_equal(twin.log_probabilities, model.log_probabilities)
+
+
+@pytest.mark.parametrize("k", [7, 8, 9])
+def test_each_path_is_the_one_asked_for(k, path):
+    """The fixture's choice is real: the compiled kernels run up to ``COMPILED_K`` exactly
+    when asked for (so the tests above cover both implementations)."""
+    model = JointCapabilityModel(_space(k), change_rate=1e-4)
+    assert (model._dense.kernels is not None) == (path == "compiled")
