@@ -32,9 +32,11 @@ import time
 from pathlib import Path
 
 
-def config_text(k: int, model: str, args) -> str:
+def config_text(k: int, model: str, args, policy: bool = False) -> str:
     agents = ", ".join(f'"{a}"' for a in args.agents)
     evidence = 'name = "outcome"' + ('\ntables = "pattern"' if model == "joint" else "")
+    if policy:  # the recommended estimator's policy source, scored locally
+        evidence += POLICY.format(weight=args.policy_weight, around=args.around)
     block = f"\nmax_block = {args.max_block}" if model == "factored" and args.max_block else ""
     return f"""# experiments/scaling.py: k = {k}, the {model} model
 seed = {args.seed}
@@ -64,6 +66,18 @@ name = "{model}"{block}
 """
 
 
+POLICY = """
+
+[[evidence]]
+name = "policy"
+combinations = "local"
+around = "{around}"
+temperature = 3.0
+variant = "masked-combination"
+repeats = "learned"
+weight = {weight}"""
+
+
 def pairs(k: int, args) -> int:
     """``--pair-kinds``: errand kinds needing two capabilities (-1: k of them, a chain
     through every capability)."""
@@ -71,11 +85,12 @@ def pairs(k: int, args) -> int:
     return k if m < 0 else min(m, k if k > 1 else 0)
 
 
-def run_one(k: int, model: str, args, bank: Path | None) -> dict:
-    out = Path(args.out) / f"k{k}-{model}"
+def run_one(k: int, model: str, args, bank: Path | None, policy: bool = False) -> dict:
+    name = f"k{k}-{model}" + ("-policy" if policy else "")
+    out = Path(args.out) / name
     out.mkdir(parents=True, exist_ok=True)
-    cfg = out.parent / f"k{k}-{model}.toml"
-    cfg.write_text(config_text(k, model, args))
+    cfg = out.parent / f"{name}.toml"
+    cfg.write_text(config_text(k, model, args, policy))
     cmd = [sys.executable, "-c", "from capframe.cli import main; main()", "run", str(cfg),
            "--out", str(out), "--quiet",
            "--no-plots"]
@@ -89,7 +104,7 @@ def run_one(k: int, model: str, args, bank: Path | None) -> dict:
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"k = {k}, {model}: capframe run failed:\n{err[-2000:]}")
     summary = json.loads((out / "summary.json").read_text())
-    row = {"k": k, "model": model, "wall_s": round(wall, 1),
+    row = {"k": k, "model": model + (" + policy" if policy else ""), "wall_s": round(wall, 1),
            "peak_rss_mib": round(usage.ru_maxrss / 1024, 1),
            "pretrain_s": summary["wall_time_s"].get("pretrain"),
            "online_s": summary["wall_time_s"].get("online"), "agents": {}}
@@ -116,6 +131,19 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def early_table(rows: list[dict]) -> str:
+    """Right at the end and the early return, per k, evidence and agent."""
+    lines = ["| k | evidence | agent | runs | every capability right | present right | "
+             "absent right | early return | online s |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for agent, a in r["agents"].items():
+            lines.append(f"| {r['k']} | {r['model']} | {agent} | {a['runs']} | {a['all']:.3f} "
+                         f"| {a['present']:.3f} | {a['absent']:.3f} | {a['early'][0]:.3f} ± "
+                         f"{a['early'][1]:.3f} | "
+                         f"{r['online_s']} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ks", type=int, nargs="+", default=[4, 8, 12, 16, 24])
@@ -131,11 +159,20 @@ def main(argv=None) -> None:
                     help="errand kinds that need two capabilities, i and i + 1 (-1: k)")
     ap.add_argument("--max-block", type=int, default=0,
                     help="the factored model's max_block (0: its default)")
+    ap.add_argument("--policy", choices=("none", "local", "both"), default="none",
+                    help="policy evidence, combinations = local: none (outcome alone), "
+                    "local (outcome + policy), both (each, on the same bank)")
+    ap.add_argument("--policy-weight", type=float, default=0.05)
+    ap.add_argument("--around", default="auto", help="the policy source's around")
     ap.add_argument("--out", default="runs/scaling")
     args = ap.parse_args(argv)
     rows = []
     for k in args.ks:
-        rows.append(run_one(k, "factored", args, None))
+        rows.append(run_one(k, "factored", args, None, policy=args.policy == "local"))
+        if args.policy == "both":
+            bank = Path(args.out) / f"k{k}-factored" / "bank.npz"
+            rows.append(run_one(k, "factored", args, bank, policy=True))
+            print(early_table(rows[-2:]).split("\n", 2)[-1], flush=True)
         if k <= args.exact_up_to:
             bank = Path(args.out) / f"k{k}-factored" / "bank.npz"
             rows.append(run_one(k, "joint", args, bank))
@@ -143,6 +180,8 @@ def main(argv=None) -> None:
               flush=True)
     Path(args.out, "scaling.json").write_text(json.dumps(rows, indent=2))
     print(table(rows))
+    if args.policy != "none":
+        print(early_table(rows))
 
 
 if __name__ == "__main__":

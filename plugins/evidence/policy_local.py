@@ -87,11 +87,11 @@ def combination_scores(source, batch, combos: np.ndarray) -> np.ndarray | None:
     obs = np.asarray([batch.observations[i] for i in rows])
     acts = batch.actions[rows]
     enabled = batch.enabled[rows]
-    eff = np.broadcast_to(combos[:, None], (len(combos), len(rows)))
     if p.variant == "masked-combination":
         avail = np.array([source._available(e) for e in enabled], dtype=np.int64)
-        eff = eff & avail[None, :]
-    q = _values(source.context.bank, eff, obs)  # (m, r, A)
+        q = _values(source.context.bank, combos[:, None] & avail[None, :], obs)  # (m, r, A)
+    else:
+        q = source.context.bank.values_of(combos.tolist(), obs)
     r = np.arange(len(rows))
     if refs is not None:
         from capframe_plugins.evidence.policy import preference_log_probs
