@@ -118,29 +118,23 @@ def run_one(k: int, model: str, args, bank: Path | None, policy: bool = False) -
     return row
 
 
-def table(rows: list[dict]) -> str:
-    lines = ["| k | model | agent | runs | present right | absent right | every capability "
-             "right | wall s (pre-train / online) | peak RSS MiB |",
-             "|---|---|---|---|---|---|---|---|---|"]
+def table(rows: list[dict], early: bool = False) -> str:
+    """The Markdown table of docs/scaling.md; ``early``: right at the end and the early
+    return, per k, evidence and agent (the policy evidence's table)."""
+    head = ("| k | evidence | agent | runs | every capability right | present right | absent "
+            "right | early return | online s |") if early else \
+        ("| k | model | agent | runs | present right | absent right | every capability "
+         "right | wall s (pre-train / online) | peak RSS MiB |")
+    lines = [head, "|---" * 9 + "|"]
     for r in rows:
         for agent, a in r["agents"].items():
-            lines.append(f"| {r['k']} | {r['model']} | {agent} | {a['runs']} | "
-                         f"{a['present']:.3f} | {a['absent']:.3f} | {a['all']:.3f} | "
-                         f"{r['wall_s']} ({r['pretrain_s']} / {r['online_s']}) | "
-                         f"{r['peak_rss_mib']} |")
-    return "\n".join(lines)
-
-
-def early_table(rows: list[dict]) -> str:
-    """Right at the end and the early return, per k, evidence and agent."""
-    lines = ["| k | evidence | agent | runs | every capability right | present right | "
-             "absent right | early return | online s |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        for agent, a in r["agents"].items():
-            lines.append(f"| {r['k']} | {r['model']} | {agent} | {a['runs']} | {a['all']:.3f} "
-                         f"| {a['present']:.3f} | {a['absent']:.3f} | {a['early'][0]:.3f} ± "
-                         f"{a['early'][1]:.3f} | "
-                         f"{r['online_s']} |")
+            right = f"{a['all']:.3f} | {a['present']:.3f} | {a['absent']:.3f}" if early else \
+                f"{a['present']:.3f} | {a['absent']:.3f} | {a['all']:.3f}"
+            rest = f"{a['early'][0]:.3f} ± {a['early'][1]:.3f} | {r['online_s']}" if early \
+                else f"{r['wall_s']} ({r['pretrain_s']} / {r['online_s']}) | " \
+                f"{r['peak_rss_mib']}"
+            lines.append(f"| {r['k']} | {r['model']} | {agent} | {a['runs']} | {right} | "
+                         f"{rest} |")
     return "\n".join(lines)
 
 
@@ -172,7 +166,7 @@ def main(argv=None) -> None:
         if args.policy == "both":
             bank = Path(args.out) / f"k{k}-factored" / "bank.npz"
             rows.append(run_one(k, "factored", args, bank, policy=True))
-            print(early_table(rows[-2:]).split("\n", 2)[-1], flush=True)
+            print(table(rows[-2:], early=True).split("\n", 2)[-1], flush=True)
         if k <= args.exact_up_to:
             bank = Path(args.out) / f"k{k}-factored" / "bank.npz"
             rows.append(run_one(k, "joint", args, bank))
@@ -181,7 +175,7 @@ def main(argv=None) -> None:
     Path(args.out, "scaling.json").write_text(json.dumps(rows, indent=2))
     print(table(rows))
     if args.policy != "none":
-        print(early_table(rows))
+        print(table(rows, early=True))
 
 
 if __name__ == "__main__":

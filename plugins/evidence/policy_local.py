@@ -54,8 +54,8 @@ def reference(source, batch) -> int:
 
 
 def local_factors(source, batch) -> list:
-    """``k`` one-capability factors around :func:`reference` (empty when no pair of the
-    batch counts)."""
+    """``k`` one-capability factors around :func:`reference`, those that are not 0 (empty
+    when no pair of the batch counts)."""
     k = source.context.bank.space.k
     ref = reference(source, batch)
     combos = np.array([ref] + [ref ^ (1 << j) for j in range(k)], dtype=np.int64)
@@ -63,10 +63,11 @@ def local_factors(source, batch) -> list:
     if ll is None:
         return []
     out = []
-    for j in range(k):
-        table = np.zeros(2)
-        table[1 - (ref >> j & 1)] = ll[j + 1] - ll[0]  # the flip's side; r's side is 0
-        out.append(((j,), table))
+    for j, d in enumerate((ll[1:] - ll[0]).tolist()):
+        if d != 0.0:  # a flip that changes nothing (e.g. a masked capability) is no factor
+            table = np.zeros(2)
+            table[1 - (ref >> j & 1)] = d  # the flip's side; r's side is 0
+            out.append(((j,), table))
     return out
 
 
@@ -88,7 +89,7 @@ def combination_scores(source, batch, combos: np.ndarray) -> np.ndarray | None:
     acts = batch.actions[rows]
     enabled = batch.enabled[rows]
     if p.variant == "masked-combination":
-        avail = np.array([source._available(e) for e in enabled], dtype=np.int64)
+        avail = np.array([_available(source, e) for e in enabled], dtype=np.int64)
         q = _values(source.context.bank, combos[:, None] & avail[None, :], obs)  # (m, r, A)
     else:
         q = source.context.bank.values_of(combos.tolist(), obs)
@@ -101,6 +102,16 @@ def combination_scores(source, batch, combos: np.ndarray) -> np.ndarray | None:
 
     mask = None if p.variant == "paper" else enabled[None]
     return policy_log_probs(q, mask, p)[:, r, acts].sum(axis=1)
+
+
+def _available(source, mask: np.ndarray) -> int:
+    """``source._available(mask)``, remembered per mask (there are few)."""
+    memo = source.__dict__.setdefault("_available_memo", {})
+    key = mask.tobytes()
+    got = memo.get(key)
+    if got is None:
+        got = memo[key] = source._available(mask)
+    return got
 
 
 def _values(bank, eff: np.ndarray, obs: np.ndarray) -> np.ndarray:

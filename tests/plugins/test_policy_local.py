@@ -81,13 +81,14 @@ def test_the_factors_are_the_dense_log_ratios_around_the_estimate(world, repeats
             if not np.any(want):  # no pair counted (repeats once / learned)
                 assert got == []
                 continue
-            assert [s for s, _ in got] == [(j,) for j in range(K)]
-            for j, (_, table) in enumerate(got):
+            tables = dict(got)
+            for j in range(K):
                 flip = ref ^ (1 << j)
+                table = tables.get((j,), np.zeros(2))  # a flip that changes nothing: none
                 assert table[ref >> j & 1] == 0.0  # the reference's own side
                 np.testing.assert_allclose(table[flip >> j & 1], want[flip] - want[ref],
                                            rtol=1e-12, atol=1e-12)
-                nonzero += table[flip >> j & 1] != 0.0
+                nonzero += (j,) in tables
         assert nonzero > 0
 
 
@@ -116,6 +117,7 @@ def test_around_all_present_scores_the_flips_of_everyone(world):
     got = _source(bank, init, combinations="local", around="all-present"
                   ).log_likelihood_factors(batch)
     top = 2 ** K - 1
+    assert len(got) == K
     for j, (_, table) in enumerate(got):
         np.testing.assert_allclose(table, [full[top ^ (1 << j)] - full[top], 0.0], atol=1e-12)
 
