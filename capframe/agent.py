@@ -29,6 +29,7 @@ from attrs.validators import optional
 from capframe.bank import COMBINATION_SETS, PolicyBank
 from capframe.interfaces import Learner, Task
 from capframe.session import Session
+from capframe.trace import Trace
 from capframe.validators import (at_least_one, non_negative, one_of, open_unit_interval,
                                  unit_interval)
 
@@ -302,8 +303,9 @@ def online_explorer(task: Task, session: Session | None, bank: PolicyBank | None
 class OnlineResult:
     returns: list[float]
     """Undiscounted return per episode."""
-    estimates: list[tuple[int, tuple[float, ...]]]
-    """``(evidence pairs used, marginals)`` at the start and after each update."""
+    estimates: Trace | list
+    """``(evidence pairs used, marginals)`` at the start and after each update (a
+    :class:`~capframe.trace.Trace`; empty list without a session)."""
     steps: int = 0
 
 
@@ -361,7 +363,7 @@ class _Estimation:
         if self.estimates[-1][0] != session.n_evidence and session.n_updates and \
                 self.updates % self.record_every:
             self.estimates.append(self._record())
-        return self.estimates
+        return Trace.of(self.estimates)
 
 
 def run_online(task: Task, learner: Learner, session: Session | None, bank: PolicyBank | None,

@@ -33,6 +33,7 @@ from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADE
                              merged_csv, read_part, write_part)
 from capframe.session import Session
 from capframe.sizing import check_size, run_size
+from capframe.trace import Trace
 from capframe.workers import map_jobs, stop_on_signals, uninterrupted
 
 
@@ -255,8 +256,9 @@ def _results_of(tables: dict, names) -> tuple[dict, list | None]:
     for agent, _trial, _combo, step, cap, p in tables["estimates"]:
         cells.setdefault((agent, int(step)), [0.0] * len(names))[index[cap]] = float(p)
     for (agent, step), marg in cells.items():
-        results.setdefault(agent, ([], []))[1].append((step, tuple(marg)))
-    return results, tables.get("contributions")
+        results.setdefault(agent, ([], []))[1].append((step, marg))
+    return {agent: (ret, Trace.of(est) if est else est)
+            for agent, (ret, est) in results.items()}, tables.get("contributions")
 
 
 def _trial_job(args):

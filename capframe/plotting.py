@@ -10,6 +10,7 @@ import numpy as np
 
 from capframe.agent import AGENTS
 from capframe.results import read_estimates, read_returns
+from capframe.trace import Trace
 
 COLORS = {"rl": "tab:gray", "rlc": "tab:blue", "rlc-kexp": "tab:red"}
 
@@ -59,9 +60,10 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
     for i, agent in enumerate(agents):
         for j, combo in enumerate(combos):
             ax = axes[i][j]
-            runs = [v for (t, c), v in sorted(est[agent].items()) if c == combo]
+            runs = [Trace.of(v, space.k) for (t, c), v in sorted(est[agent].items())
+                    if c == combo]
             # up to the last step every trial reached, so each point averages all trials
-            horizon = min(seq[-1][0] for seq in runs) if runs else 0
+            horizon = min(int(r.steps[-1]) for r in runs) if runs else 0
             if max_step is not None:
                 horizon = min(horizon, max_step)
             steps, means = _thin(*_mean_by_step(runs, horizon, space.k))
@@ -80,14 +82,16 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
 
 def _mean_by_step(runs, horizon: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The recorded steps up to ``horizon`` and, per step, the mean of each marginal over
-    the runs that recorded it: ``(steps, (len(steps), k) means)``."""
-    rows = [(s, *marg) for seq in runs for s, marg in seq if s <= horizon]
-    if not rows:
+    the runs (:class:`~capframe.trace.Trace`) that recorded it: ``(steps, (len(steps), k)
+    means)``."""
+    kept = [(r.steps <= horizon) for r in runs]
+    if not any(m.any() for m in kept):
         return np.zeros(0, int), np.zeros((0, k))
-    table = np.array(rows, dtype=float)
-    steps, inverse = np.unique(table[:, 0], return_inverse=True)
+    at = np.concatenate([r.steps[m] for r, m in zip(runs, kept)])
+    marg = np.concatenate([r.marginals[m] for r, m in zip(runs, kept)])
+    steps, inverse = np.unique(at, return_inverse=True)
     counts = np.bincount(inverse, minlength=len(steps))
-    sums = np.stack([np.bincount(inverse, weights=table[:, 1 + j], minlength=len(steps))
+    sums = np.stack([np.bincount(inverse, weights=marg[:, j], minlength=len(steps))
                      for j in range(k)], axis=1)
     return steps.astype(int), sums / counts[:, None]
 

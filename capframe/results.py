@@ -10,12 +10,14 @@ from typing import Any
 import numpy as np
 
 from capframe.agent import AGENTS
+from capframe.trace import Trace
 
 
 Returns = dict[str, dict[tuple[int, str], list[float]]]
 """agent -> (trial, combination name) -> return per episode."""
-Estimates = dict[str, dict[tuple[int, str], list[tuple[int, tuple[float, ...]]]]]
-"""agent -> (trial, combination name) -> [(evidence step, marginals in capability order)]."""
+Estimates = dict[str, dict[tuple[int, str], Trace]]
+"""agent -> (trial, combination name) -> the run's :class:`~capframe.trace.Trace` (read as
+``[(evidence step, marginals in capability order)]``; such a list is accepted too)."""
 
 
 def read_returns(out: Path) -> Returns:
@@ -37,9 +39,12 @@ def read_estimates(out: Path, capability_names) -> Estimates:
             if row is None:
                 row = cells[key] = [0.0] * k
             row[index[cap]] = float(p)
-    data: Estimates = defaultdict(lambda: defaultdict(list))
+    runs: dict = defaultdict(lambda: defaultdict(list))
     for (agent, trial, combo, step), marg in cells.items():
-        data[agent][(trial, combo)].append((step, tuple(marg)))
+        runs[agent][(trial, combo)].append((step, marg))
+    data: Estimates = defaultdict(dict)
+    for agent, by_run in runs.items():
+        data[agent] = {key: Trace.of(seq) for key, seq in by_run.items()}
     return data
 
 
@@ -104,8 +109,8 @@ def _estimate_summary(agent: str, runs, space, d: float, episodes: int, truth) -
     never = 0
     for (trial, combo), seq in runs.items():
         true = truth(combo)
-        steps = np.array([s for s, _ in seq])
-        marg = np.array([m for _, m in seq])  # (updates, k)
+        trace = Trace.of(seq, space.k)
+        steps, marg = trace.steps, trace.marginals  # (updates,), (updates, k)
         present = np.array([bool(true >> j & 1) for j in range(space.k)])
         right = (marg >= d) == present[None, :]
         for j, name in enumerate(space.names):
@@ -132,8 +137,7 @@ def _estimate_summary(agent: str, runs, space, d: float, episodes: int, truth) -
     }
 
 
-def run_convergence(seq: list[tuple[int, tuple[float, ...]]], true: int, threshold: float
-                    ) -> dict[str, Any]:
+def run_convergence(seq: Trace | list, true: int, threshold: float) -> dict[str, Any]:
     """When one run's thresholded estimate is right: ``seq`` is ``[(evidence step,
     marginals)]`` from the prior on, ``true`` the person's combination. Capability ``j`` is
     estimated present iff its marginal is ``>= threshold``; the estimate is right when every
@@ -141,8 +145,8 @@ def run_convergence(seq: list[tuple[int, tuple[float, ...]]], true: int, thresho
     None); ``right_for_good`` (the step from which it stays right to the end, None when it
     is wrong at the end); ``fraction_right`` (of the recorded updates); and per capability
     ``capability_right_for_good`` (step or None)."""
-    steps = np.array([s for s, _ in seq])
-    marg = np.array([m for _, m in seq], dtype=np.float64)
+    trace = Trace.of(seq)
+    steps, marg = trace.steps, trace.marginals
     present = np.array([bool(true >> j & 1) for j in range(marg.shape[1])])
     right_each = (marg >= threshold) == present[None, :]
     right = right_each.all(axis=1)

@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 from capframe.checkpoint import atomic_write_bytes
 from capframe.errors import ConfigError
+from capframe.trace import Trace
 
 LOCK_NAME = ".capframe.lock"
 PART_FORMAT = "capframe-part/1"
@@ -264,7 +265,9 @@ def job_tables(results, trial: int, cname: str, names) -> dict[str, CsvRows]:
         pre = _fields(agent, trial, cname)
         ret.append("".join([f"{pre},{ep},{g!r}\n" for ep, g in enumerate(returns)]))
         n_ret += len(returns)
-        est.append("".join([f"{pre},{step},{q},{m!r}\n" for step, marg in estimates
+        pairs = zip(estimates.steps.tolist(), estimates.marginals.tolist()) \
+            if isinstance(estimates, Trace) else estimates
+        est.append("".join([f"{pre},{step},{q},{m!r}\n" for step, marg in pairs
                             for q, m in zip(quoted, marg)]))
         n_est += len(estimates) * len(names)
     return {"returns": CsvRows(csv_bytes(RETURNS_HEADER, []) + "".join(ret).encode(), n_ret),

@@ -13,6 +13,7 @@ import numpy as np
 
 from capframe import seeding
 from capframe.agent import AGENTS
+from capframe.trace import Trace
 
 
 def optional_kernel(module: str, task):
@@ -179,10 +180,13 @@ def run_compiled(cfg, bank, jobs, make_person, make_session, threads: int = 1) -
         est = []
         if agent > 0:
             k = n_rec[i]
-            est = list(zip(rec_n[i, :k].tolist(), map(tuple, rec_m[i, :k].tolist())))
             n_ev, updates = int(finals[i, 0]), int(finals[i, 1])
-            if updates and est[-1][0] != n_ev and updates % se[7]:
-                est.append((n_ev, tuple(rec_m[i, -1].tolist())))
+            final = bool(updates and rec_n[i, k - 1] != n_ev and updates % se[7])
+            keep = np.r_[:k, rec_m.shape[1] - 1] if final else np.arange(k)
+            steps = rec_n[i, keep]  # copies (fancy indexing): the large buffers can go
+            if final:  # the final estimate, between records, kept in the last slot
+                steps[-1] = n_ev
+            est = Trace(steps, rec_m[i, keep])
         out.setdefault((trial, combo), {})[AGENTS[agent]] = (returns[i].tolist(), est)
     return out
 

@@ -22,6 +22,7 @@ from capframe.agent import AGENTS, PROBE_MIN_INFORMATIVENESS
 from capframe.lockstep.estimator import BatchedSessions
 from capframe.lockstep.learners import runs_learner
 from capframe.lockstep.tape import Uniforms
+from capframe.trace import Trace
 
 
 class _Runs:
@@ -260,7 +261,7 @@ class Engine:
             n_final = int(sess.n_evidence[i])
             if ups and rec[-1][0] != n_final and len(ups) % every:
                 rec.append((n_final, tuple(sess.marginals[i].tolist())))
-            out.append(rec)
+            out.append(Trace.of(rec))
         return out
 
 

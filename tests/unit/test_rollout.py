@@ -115,8 +115,10 @@ def _seeded_results(make, outcome: bool, episodes: int) -> dict:
             res = ag.run_online(task, learner, session, bank, AgentParams(**kw), 12, rng,
                                 guided=agent == "rlc-kexp", record_every=2,
                                 changes=[(4, 0), (8, last)] if variant == "full" else ())
-            out[f"{agent}-{variant}"] = _digest([res.returns, res.estimates, res.steps,
-                                                 learner.q, rng.getstate()])
+            # the estimates as the (step, marginals) pairs they read as (a Trace's repr
+            # is not its content)
+            out[f"{agent}-{variant}"] = _digest([res.returns, list(res.estimates),
+                                                 res.steps, learner.q, rng.getstate()])
     return out
 
 
