@@ -87,15 +87,19 @@ class PolicyBank:
 
     def policy_of(self, combination: int) -> Learner:
         """The policy for ``combination``: its own, or (designed bank) the nearest's."""
+        return self.policies[self._index(combination)]
+
+    def _index(self, combination: int) -> int:
+        """Where in ``policies`` :meth:`policy_of` finds ``combination``'s policy."""
         if self._slot is None:
-            return self.policies[combination]
+            return combination
         i = self._slot.get(combination)
         if i is None:
             i = min(range(len(self.combinations)), key=lambda n: (
                 (self.combinations[n] ^ combination).bit_count(),
                 self.combinations[n].bit_count()))
             self._slot[combination] = i
-        return self.policies[i]
+        return i
 
     def _complete(self, what: str) -> None:
         if self.combinations is not None:
@@ -130,19 +134,28 @@ class PolicyBank:
             return table[:, np.asarray(observations, dtype=np.intp)]
         return np.stack([p.batch_action_values(observations) for p in self.policies])
 
-    def values_of(self, combinations: Sequence[int], observations: Sequence) -> np.ndarray:
-        """``(len(combinations), len(observations), n_actions)`` pre-trained action values of
-        a few combinations (:meth:`policy_of`: a designed bank's nearest policy)."""
-        out = []
-        for c in combinations:
-            p = self.policy_of(int(c))
-            key = ("values_of", id(p))  # a bank's policies never change
-            table = self.cache.get(key)
-            if table is None and hasattr(p, "table"):
-                table = self.cache[key] = p.table
-            out.append(np.asarray(p.batch_action_values(observations), dtype=np.float64)
-                       if table is None else table[np.asarray(observations, dtype=np.intp)])
-        return np.stack(out)
+    def values_of(self, combinations, observations: Sequence) -> np.ndarray:
+        """``(m, len(observations), n_actions)`` pre-trained action values of a few
+        combinations (:meth:`policy_of`: a designed bank's nearest policy): ``combinations``
+        ``(m,)``, or ``(m, len(observations))``, one combination per observation."""
+        combos = np.asarray(combinations, dtype=np.int64)
+        r = np.arange(len(observations))[None, :]
+        stacked = self.cache.get("values_of")  # the policies' tables (they never change)
+        if stacked is None:
+            tabular = all(hasattr(p, "table") for p in self.policies)
+            stacked = self.cache["values_of"] = \
+                np.stack([p.table for p in self.policies]) if tabular else False
+        if stacked is not False:
+            flat = combos.ravel().tolist()
+            index = {c: self._index(c) for c in set(flat)}
+            slots = np.array([index[c] for c in flat], dtype=np.intp).reshape(combos.shape)
+            obs = np.asarray(observations, dtype=np.intp)[None, :]
+            return stacked[slots[:, None] if slots.ndim == 1 else slots, obs]
+        unique, inverse = np.unique(combos, return_inverse=True)
+        values = np.stack([np.asarray(self.policy_of(c).batch_action_values(observations),
+                                      dtype=np.float64) for c in unique.tolist()])
+        inverse = inverse.reshape(combos.shape)
+        return values[inverse] if combos.ndim == 1 else values[inverse, r]
 
     def greedy_action(self, combination: int, observation, enabled=None) -> int:
         """``argmax_a q*(s, a | c)`` among enabled actions (paper Alg. 2, line 6)."""

@@ -90,9 +90,9 @@ def combination_scores(source, batch, combos: np.ndarray) -> np.ndarray | None:
     enabled = batch.enabled[rows]
     if p.variant == "masked-combination":
         avail = np.array([_available(source, e) for e in enabled], dtype=np.int64)
-        q = _values(source.context.bank, combos[:, None] & avail[None, :], obs)  # (m, r, A)
+        q = source.context.bank.values_of(combos[:, None] & avail[None, :], obs)  # (m, r, A)
     else:
-        q = source.context.bank.values_of(combos.tolist(), obs)
+        q = source.context.bank.values_of(combos, obs)
     r = np.arange(len(rows))
     if refs is not None:
         from capframe_plugins.evidence.policy import preference_log_probs
@@ -112,11 +112,3 @@ def _available(source, mask: np.ndarray) -> int:
     if got is None:
         got = memo[key] = source._available(mask)
     return got
-
-
-def _values(bank, eff: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    """``(m, r, A)``: row ``i``'s values under combination ``eff[c, i]``, from one
-    ``values_of`` call over the distinct combinations."""
-    unique, inverse = np.unique(eff, return_inverse=True)
-    values = bank.values_of(unique.tolist(), obs)  # (u, r, A)
-    return values[inverse.reshape(eff.shape), np.arange(len(obs))[None, :]]

@@ -260,3 +260,34 @@ def test_a_conditioned_bank_answers_a_few_combinations_in_one_pass():
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(got, bank.values(obs)[combos], rtol=1e-5, atol=1e-6)
         assert not np.allclose(got[0], got[2])
+        per_pair = np.array([[3, 0, 5, 3, 2 ** k - 1], [0, 0, 1, 1, 2]])  # one per observation
+        np.testing.assert_allclose(
+            bank.values_of(per_pair, obs),
+            [[bank.policy_of(c).batch_action_values([o])[0] for c, o in zip(row, obs)]
+             for row in per_pair], rtol=1e-5, atol=1e-6)
+
+
+def test_a_designed_bank_answers_with_its_nearest_policies():
+    from capframe.bank import designed_combinations
+    from capframe_plugins.tasks.errands import ErrandsParams, ErrandsTask
+
+    rng = np.random.default_rng(2)
+    task = ErrandsTask(params=ErrandsParams(n_capabilities=5))
+    n, a = task.n_discrete_states, task.action_space.n
+    designed = designed_combinations(task.requirement_matrix)
+
+    def table():
+        t = TabularQ(n, a)
+        t.q = rng.normal(size=(n, a)).tolist()
+        return t
+
+    bank = PolicyBank(task.capability_space, task.action_names, [table() for _ in designed],
+                      table(), combinations=designed)
+    obs = [0, 4, 9, 4]
+    combos = np.array([31, 30, 0b00110, 0b10101])  # held, held, nearest, nearest
+    want = np.stack([bank.policy_of(c).batch_action_values(obs) for c in combos])
+    np.testing.assert_array_equal(bank.values_of(combos, obs), want)
+    per_pair = np.array([[31, 0, 30, 0b00110]])
+    np.testing.assert_array_equal(bank.values_of(per_pair, obs)[0],
+                                  [want[0, 0], bank.policies[designed.index(0)].table[4],
+                                   want[1, 2], want[2, 3]])

@@ -271,15 +271,16 @@ class ConditionedBank(PolicyBank):
         idx = (np.arange(slots)[:, None] * self.n_states + obs[None, :]).ravel()
         return self.master.batch_action_values(idx).reshape(slots, len(obs), self.n_actions)
 
-    def values_of(self, combinations: Sequence[int], observations: Sequence) -> np.ndarray:
-        """A few combinations' action values, one forward pass of ``Q(s, c)`` at any ``k``
-        (the policy source's ``combinations = "local"``)."""
+    def values_of(self, combinations, observations: Sequence) -> np.ndarray:
+        """A few combinations' action values (``(m,)``, or ``(m, len(observations))``: one
+        per observation), one forward pass of ``Q(s, c)`` at any ``k``."""
         obs = np.asarray(observations, dtype=np.intp)
-        combos = np.array([int(c) for c in combinations], dtype=np.intp)
+        combos = np.asarray(combinations, dtype=np.int64)
+        combos = np.broadcast_to(combos[:, None] if combos.ndim == 1 else combos,
+                                 (len(combos), len(obs)))
         if not self.slotted:
-            idx = (combos[:, None] * self.n_states + obs[None, :]).ravel()
-            return self.master.batch_action_values(idx).reshape(len(combos), len(obs),
-                                                                  self.n_actions)
+            idx = (combos * self.n_states + obs[None, :]).ravel()
+            return self.master.batch_action_values(idx).reshape(*combos.shape, self.n_actions)
         return coded_values(self.master.net.layers, self.master._row_source.base, combos,
                             obs, self.master.device)
 

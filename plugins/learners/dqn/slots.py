@@ -85,21 +85,23 @@ class SlotRows:
                           self._codes[torch.div(idx, n, rounding_mode="floor")]), 1)
 
 
-def coded_values(layers, base: np.ndarray, combinations, observations, device) -> np.ndarray:
-    """``(len(combinations), len(observations), n_actions)`` float64: ``Q(s, c)`` of the
-    network ``layers`` for every pair of a combination's code and a state, one forward pass
-    over the rows ``[base[s], code(c)]`` (``base``: the ``(n, d)`` state features)."""
+def coded_values(layers, base: np.ndarray, combinations: np.ndarray, observations,
+                 device) -> np.ndarray:
+    """``(m, len(observations), n_actions)`` float64: ``Q(s, c)`` of the network ``layers``
+    for ``combinations[i, j]`` (an ``(m, len(observations))`` int array) at observation
+    ``j``, one forward pass over the rows ``[base[s], code(c)]`` (``base``: the ``(n, d)``
+    state features)."""
     import torch
 
     from .network import forward
 
     obs = np.asarray(observations, dtype=np.intp)
-    k = layers[0][0].shape[0] - base.shape[1]
-    codes = np.stack([combination_code(c, k) for c in combinations])  # (m, k)
-    m, r = len(codes), len(obs)
-    x = np.concatenate([np.broadcast_to(base[obs], (m, r, base.shape[1])),
-                        np.broadcast_to(codes[:, None, :], (m, r, k))], axis=2)
-    table = torch.from_numpy(np.ascontiguousarray(x.reshape(m * r, -1), dtype=np.float32))
+    combos = np.asarray(combinations, dtype=np.int64)
+    m, r, d = combos.shape[0], len(obs), base.shape[1]
+    k = layers[0][0].shape[0] - d
+    codes = 2.0 * ((combos[:, :, None] >> np.arange(k)) & 1) - 1.0  # (m, r, k)
+    x = np.concatenate([np.broadcast_to(base[obs], (m, r, d)), codes], axis=2)
+    table = torch.from_numpy(np.ascontiguousarray(x.reshape(m * r, d + k), dtype=np.float32))
     with torch.no_grad():
         q = forward(layers, table.to(device), torch.arange(m * r, device=device))
     return q.cpu().numpy().astype(np.float64).reshape(m, r, -1)
