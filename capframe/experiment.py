@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import attrs
+import numpy as np
 
 from capframe import seeding
 from capframe.agent import AGENTS, pretrain_policy, run_online
@@ -26,7 +27,7 @@ from capframe.config import ExperimentConfig, effective_config
 from capframe.outcomes import OutcomeCounts, RecordingTask
 from capframe.progress import Plain, Quiet
 from capframe.lockstep.compiled import available as compiled_available
-from capframe.lockstep.compiled import pretrain_compiled
+from capframe.lockstep.compiled import greedy_compiled, pretrain_compiled
 from capframe.lockstep.run import AUTO_PRETRAIN_EPISODES, choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
                              RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, job_tables,
@@ -134,10 +135,11 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -
     jobs = [(cfg, c, p.episodes) for c in combos] + [(cfg, None, rand_eps)]
     jobs.sort(key=lambda j: -j[2])  # longest first
     progress.phase("pre-training", len(jobs))
+    threads = 0  # compiled pre-training and evaluation: on this many threads
     if cfg.experiment.engine != "loop" and cfg.learner.name == "tabular-q" and \
             sum(j[2] for j in jobs) >= AUTO_PRETRAIN_EPISODES and compiled_available(probe):
-        done = pretrain_compiled(cfg, jobs, make_task, make_learner,
-                                 workers or os.cpu_count() or 1)
+        threads = workers or os.cpu_count() or 1
+        done = pretrain_compiled(cfg, jobs, make_task, make_learner, threads)
         progress.advance(len(jobs))
     else:
         done = []
@@ -158,30 +160,37 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -
     random_policy = learner_from(results[None])
     meta = bank_meta(cfg)
     meta.update(pretrain=attrs.asdict(p), seed=cfg.seed,
-                greedy_returns=bank_quality(cfg, space, policies, random_policy, combos=combos))
+                greedy_returns=bank_quality(cfg, space, policies, random_policy, combos=combos,
+                                             threads=threads))
     return PolicyBank(space, probe.action_names, policies, random_policy, meta, outcomes,
                       designed)
 
 
 def bank_quality(cfg: ExperimentConfig, space, policies, random_policy, episodes: int = 100,
-                 combos: list[int] | None = None) -> dict[str, dict[str, float]]:
+                 combos: list[int] | None = None, threads: int = 0
+                 ) -> dict[str, dict[str, float]]:
     """Mean greedy return of every pre-trained policy with every person it was trained
     for (rows: the policy, columns: the person; ``combos``: a designed bank's), on seeded
     evaluation episodes. Policy ``c`` should do best with person ``c``: Eq. 4 assumes
-    ``pi*(. | s, c)`` is optimal for ``c``."""
+    ``pi*(. | s, c)`` is optimal for ``c``. ``threads > 0``: compiled on that many threads
+    (tabular policies and a task with a compiled path; the same numbers as the loop)."""
     from capframe.agent import greedy_return
 
     combos = list(range(space.n_combinations)) if combos is None else combos
-    table = {}
     named = [(space.combination_name(c), pol) for c, pol in zip(combos, policies)]
     named.append(("random", random_policy))
-    for name, pol in named:
-        table[name] = {
-            space.combination_name(c): round(greedy_return(
-                make_task(cfg, capabilities=c), pol, episodes,
-                seed=seeding.int_seed(cfg.seed, seeding.PRETRAIN, space.n_combinations + 1, c)), 2)
-            for c in combos}
-    return table
+
+    def seed_of(c):
+        return seeding.int_seed(cfg.seed, seeding.PRETRAIN, space.n_combinations + 1, c)
+
+    if threads > 0 and all(hasattr(pol, "table") for _, pol in named):
+        means = greedy_compiled(cfg, make_task, np.stack([pol.table for _, pol in named]),
+                                combos, episodes, seed_of, threads).tolist()
+    else:
+        means = [[greedy_return(make_task(cfg, capabilities=c), pol, episodes, seed=seed_of(c))
+                  for c in combos] for _, pol in named]
+    return {name: {space.combination_name(c): round(m, 2) for c, m in zip(combos, row)}
+            for (name, _), row in zip(named, means)}
 
 
 def load_bank(cfg: ExperimentConfig, path: str | Path) -> PolicyBank:
@@ -338,7 +347,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, workers: int | Non
             jobs = [j for j in jobs if j[0] in only_trials]
         log(f"running {len(jobs)} of {len(jobs) + len(kept)} jobs "
             f"({len(cfg.experiment.agents)} agents each) on {workers} worker(s)")
-        done = _run_jobs(cfg, jobs, workers, bank_file, ident, progress, engine)
+        done = _run_jobs(cfg, jobs, workers, bank_file, ident, progress, engine, bank)
         if only_trials is not None:
             return None
         done.update(kept)
@@ -424,13 +433,15 @@ def _lockstep_chunk(chunk):
 
 
 def _run_jobs(cfg: ExperimentConfig, jobs: list, workers: int, bank_file: Path, ident: dict,
-              progress, engine: str = "loop") -> dict:
+              progress, engine: str = "loop", bank: PolicyBank | None = None) -> dict:
     """Run the jobs (lock-step: in chunks stepped together; compiled: here, on ``workers``
-    threads); ``(trial, combo) -> (results, contribution rows)``."""
+    threads, with ``bank``, ``bank_file``'s); ``(trial, combo) -> (results, rows)``."""
     done = {}
     progress.phase("online", len(jobs))
     if engine == "compiled":
-        _init_worker(cfg, bank_file, ident)
+        # the file's policies and counts (tables are built from sorted counts), not reread
+        _WORKER.update(cfg=cfg, bank=bank if bank is not None else load_bank(cfg, bank_file),
+                       ident=ident)
         parts = chunks(jobs, len(cfg.experiment.agents), 1)
         results = (job for chunk in parts
                    for job in lockstep_job(chunk, _WORKER, "compiled", workers))

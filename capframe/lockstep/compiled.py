@@ -92,27 +92,32 @@ def _session_tuple(cfg, template, bank, q0, n_states):
 
 
 def _in_threads(calls, threads: int) -> list:
-    """Run ``calls`` (``(fn, args)``; compiled kernels release the GIL) at most ``threads``
-    at a time, in daemon threads (a SIGTERM in the main thread ends the process without
-    waiting for them); their results in order, or the first exception, re-raised here."""
+    """Run ``calls`` (``(fn, args)``; compiled kernels release the GIL) on at most
+    ``threads`` daemon threads (a SIGTERM in the main thread ends the process without
+    waiting for them), each thread taking the next call in order as it finishes one (give
+    the longest first); their results in order, or the first exception, re-raised here."""
+    import itertools
     import threading
 
     results, failed = [None] * len(calls), []
+    order = itertools.count()  # next() on it is atomic under the GIL
 
-    def work(i, fn, args):
-        try:
-            results[i] = fn(*args)
-        except Exception as exc:
-            failed.append(exc)
+    def work():
+        for i in iter(order.__next__, None):
+            if i >= len(calls) or failed:
+                return
+            fn, args = calls[i]
+            try:
+                results[i] = fn(*args)
+            except Exception as exc:
+                failed.append(exc)
 
-    step = max(1, threads)
-    for lo in range(0, len(calls), step):
-        batch = [threading.Thread(target=work, args=(i, *calls[i]), daemon=True)
-                 for i in range(lo, min(lo + step, len(calls)))]
-        for t in batch:
-            t.start()
-        for t in batch:
-            t.join()
+    pool = [threading.Thread(target=work, daemon=True)
+            for _ in range(max(1, min(threads, len(calls))))]
+    for t in pool:
+        t.start()
+    for t in pool:
+        t.join()
     if failed:
         raise failed[0]
     return results
@@ -195,7 +200,7 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
     """:func:`capframe.experiment._pretrain_job` for every ``(cfg, combo, episodes)`` job,
     compiled, the policies on ``threads`` threads: ``[(combo, state_dict, counts)]``, the
     same tables and counts as the loop."""
-    from capframe.lockstep import kernel
+    from capframe.lockstep import pretrain_kernel as kernel
     from capframe.lockstep.mt import state_of
     from capframe.outcomes import OutcomeCounts
 
@@ -229,3 +234,35 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
                          zip(keys.tolist(), rewards.tolist(), n_seen.tolist())}
         out.append((combo, {"q": args[6], "visits": args[7]}, counts))
     return out
+
+
+def greedy_compiled(cfg, make_task, tables, combos, episodes: int, seed_of,
+                    threads: int = 1) -> np.ndarray:
+    """:func:`capframe.agent.greedy_return` of every tabular policy (``tables``, ``(P,
+    states, actions)``) with every person in ``combos``, compiled: ``(P, len(combos))``
+    mean greedy returns, the loop's sums. ``seed_of(c)``: the evaluation seed of person
+    ``c``."""
+    from capframe.lockstep import pretrain_kernel as kernel
+    from capframe.lockstep.mt import state_of
+
+    persons = []
+    for c in combos:
+        task = make_task(cfg, capabilities=c)
+        task._seed(seed_of(c))  # what reset_index(seed=) draws from
+        persons.append((task, state_of(task._rng)))
+    path = persons[0][0].compiled_steps()
+    qs = np.ascontiguousarray(tables, dtype=np.float64)
+    pairs = [(p, j) for p in range(len(qs)) for j in range(len(combos))]
+    policy = np.array([p for p, _ in pairs], np.int64)
+    states = np.stack([path.initial_state(combos[j]) for _, j in pairs])
+    mts = np.stack([persons[j][1] for _, j in pairs])
+    totals = np.zeros(len(pairs))
+    valid = validity_table(persons[0][0], qs.shape[1])
+    bounds = np.linspace(0, len(pairs), min(threads, len(pairs)) + 1).astype(int)
+    calls = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        args = (policy[lo:hi], states[lo:hi], mts[lo:hi], qs, path.ints, path.floats, valid,
+                int(episodes), totals[lo:hi])
+        calls.append((kernel.evaluator(args), (*args, path.reset, path.step)))
+    _in_threads(calls, len(calls))
+    return totals.reshape(len(qs), len(combos)) / episodes
