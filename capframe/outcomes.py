@@ -34,6 +34,7 @@ class OutcomeCounts:
             raise ValueError(f"need at least one combination, got {n_combinations}")
         self.n_combinations = int(n_combinations)
         self.counts: dict[tuple, int] = {}
+        self._sorted: tuple | None = None  # (dict, len, total, arrays) of sorted_arrays()
 
     def record(self, combination: int, state: int, action: int, next_state: int,
                reward: float, terminated: bool) -> None:
@@ -45,6 +46,7 @@ class OutcomeCounts:
         if other.n_combinations != self.n_combinations:
             raise ValueError(f"cannot merge counts over {other.n_combinations} combinations "
                              f"into counts over {self.n_combinations}")
+        self._sorted = None
         c = self.counts
         for key, n in other.counts.items():
             c[key] = c.get(key, 0) + n
@@ -57,15 +59,32 @@ class OutcomeCounts:
     def __len__(self) -> int:
         return len(self.counts)
 
+    def sorted_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(keys (n, 5) int64: c, s, a, s', terminated; rewards; counts)`` in the order of
+        ``sorted(counts.items())`` (by c, s, a, s', reward, terminated), kept until the
+        counts change (``record``, ``merge``, or a dict of another size or total)."""
+        c = self.counts
+        held = self._sorted
+        if held is not None and held[0] is c and held[1] == len(c):
+            if held[2] == sum(c.values()):
+                return held[3]
+        if c:
+            cols = list(zip(*c))
+            keys = np.array([cols[0], cols[1], cols[2], cols[3], cols[5]], np.int64).T
+            rewards = np.array(cols[4], np.float64)
+            counts = np.fromiter(c.values(), np.int64, len(c))
+        else:
+            keys, rewards, counts = np.zeros((0, 5), np.int64), np.zeros(0), np.zeros(0, np.int64)
+        order = np.lexsort((keys[:, 4], rewards, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0]))
+        out = (np.ascontiguousarray(keys[order]), rewards[order], counts[order])
+        self._sorted = (c, len(c), int(counts.sum()), out)
+        return out
+
     # -- files ------------------------------------------------------------------------------
     def arrays(self, prefix: str = "outcomes.") -> dict[str, np.ndarray]:
         """Plain numpy arrays (no pickle) for a checkpoint: ``keys`` ``(n, 5)`` int64 (c, s, a,
         s', terminated), ``rewards`` float64, ``counts`` int64, sorted by key."""
-        items = sorted(self.counts.items())
-        keys = np.array([(c, s, a, s2, int(t)) for (c, s, a, s2, _r, t), _ in items],
-                        dtype=np.int64).reshape(-1, 5)
-        rewards = np.array([k[4] for k, _ in items], dtype=np.float64)
-        counts = np.array([n for _, n in items], dtype=np.int64)
+        keys, rewards, counts = (a.copy() for a in self.sorted_arrays())
         return {f"{prefix}keys": keys, f"{prefix}rewards": rewards, f"{prefix}counts": counts,
                 f"{prefix}n_combinations": np.array([self.n_combinations], dtype=np.int64)}
 
@@ -116,6 +135,11 @@ class OutcomeCounts:
         out.counts = {(int(c), int(s), int(a), int(s2), float(r), bool(t)): int(n)
                       for (c, s, a, s2, t), r, n in zip(keys.tolist(), rewards.tolist(),
                                                         counts.tolist())}
+        order = np.lexsort((keys[:, 4], rewards, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0]))
+        if len(out.counts) == len(keys) and (order == np.arange(len(keys))).all():
+            arrays = (np.ascontiguousarray(keys, np.int64), rewards.astype(np.float64),
+                      counts.astype(np.int64))  # as written: sorted_arrays() at no cost
+            out._sorted = (out.counts, len(keys), int(counts.sum()), arrays)
         return out
 
 

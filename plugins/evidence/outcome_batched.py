@@ -18,14 +18,20 @@ class OutcomeArrays:
         self.keep = 1.0 - p.lapse
         self.kind = table.key_kind
         n_comb = table.n_combinations
-        rewards = sorted({k[1] for cols, _, _ in table.entries.values() for k in cols}
-                         ) if self.kind == "state-reward" else []
-        self.rewards = np.array(rewards, dtype=np.float64)
-        self.n_codes = (n_states + 1) * 2 * max(1, len(rewards))
         n_sa = n_states * n_actions
         self.totals = np.zeros((n_sa, n_comb))
         self.has = np.zeros(n_sa, dtype=bool)
         self.novel_pool = np.zeros(n_sa)
+        self.n_actions = n_actions
+        self.seen_sa = np.zeros((runs, n_sa))
+        self.novel: dict = {}  # (run, code) -> online count of an outcome not in the table
+        if table.columns is not None and self.kind != "model":
+            self._from_columns(table.columns, p.beta, runs)
+            return
+        rewards = sorted({k[1] for cols, _, _ in table.entries.values() for k in cols}
+                         ) if self.kind == "state-reward" else []
+        self.rewards = np.array(rewards, dtype=np.float64)
+        self.n_codes = (n_states + 1) * 2 * max(1, len(rewards))
         codes, counts, pools = [], [], []
         for sa, (cols, totals, pooled) in table.entries.items():
             self.has[sa] = True
@@ -40,9 +46,25 @@ class OutcomeArrays:
         self.counts = np.array(counts, dtype=np.float64).reshape(-1, n_comb)[order]
         self.pools = np.array(pools, dtype=np.float64)[order]
         self.seen = np.zeros((runs, len(self.codes)))  # online counts per column
-        self.seen_sa = np.zeros((runs, n_sa))
-        self.novel: dict = {}  # (run, code) -> online count of an outcome not in the table
-        self.n_actions = n_actions
+
+    def _from_columns(self, cols: dict, beta: float, runs: int) -> None:
+        """The same arrays from the table's numpy form (``OutcomeTable.columns``): each
+        column's code, counts and pool, sorted by code (codes are distinct)."""
+        sa, has = cols["sa"], np.unique(cols["sa"])
+        self.rewards = np.unique(cols["r"]) if self.kind == "state-reward" else np.zeros(0)
+        self.n_codes = (self.n_states + 1) * 2 * max(1, len(self.rewards))
+        code = cols["s2"] * 2 + cols["t"]
+        if self.kind == "state-reward":
+            code = code * len(self.rewards) + np.searchsorted(self.rewards, cols["r"])
+        self.has[has] = True
+        self.totals[has] = cols["totals"][has]
+        self.novel_pool[has] = beta / (cols["sa_pooled"][has] + beta)
+        codes = sa * self.n_codes + code
+        order = np.argsort(codes, kind="stable")
+        self.codes = codes[order].astype(np.int64)
+        self.counts = np.ascontiguousarray(cols["per_c"][order])
+        self.pools = (cols["pooled"] / (cols["sa_pooled"][sa] + beta))[order]
+        self.seen = np.zeros((runs, len(self.codes)))
 
     def _code_of(self, key) -> int:
         if self.kind == "model":
@@ -100,6 +122,18 @@ class OutcomeArrays:
     def informativeness_table(self) -> np.ndarray:
         """``(n_states, n_actions)``: the source's own :meth:`informativeness` everywhere."""
         src = self.source
+        cols = src.table.columns
+        if cols is not None and src._scopes is None:  # the same arithmetic, as arrays
+            alpha, beta = src.params.alpha, src.params.beta
+            sa = cols["sa"]
+            pool = cols["pooled"] / (cols["sa_pooled"][sa] + beta)
+            least = ((cols["per_c"] + (alpha * pool)[:, None])
+                     / (cols["totals"][sa] + alpha)).min(axis=1)
+            shared = np.zeros(self.n_states * self.n_actions)
+            walk = np.lexsort((cols["first"], sa))  # each (s, a)'s outcomes in table order
+            np.add.at(shared, sa[walk], least[walk])  # in order, as the loop adds them
+            out = np.where(self.has, np.maximum(0.0, 1.0 - shared), 0.0)
+            return out.reshape(self.n_states, self.n_actions)
         return np.array([[src.informativeness(s, a) for a in range(self.n_actions)]
                          for s in range(self.n_states)])
 

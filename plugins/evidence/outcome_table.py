@@ -20,7 +20,21 @@ class OutcomeTable:
         self.key_kind = key_kind
         """``"state-reward"`` (``(s', r, terminated)``), ``"state"`` (``(s', terminated)``)
         or ``"model"`` (``(s', False)``, or ``(-1, True)`` for every terminal step)."""
-        self.entries: dict[int, tuple[dict, list[float], float]] = {}
+        self._entries: dict[int, tuple[dict, list[float], float]] | None = {}
+        self.columns: dict | None = None
+        """The frozen table as arrays (:func:`_columns`; from counts without
+        ``pool_equal``): the lock-step engine reads these, ``entries`` is built from them
+        when first read."""
+
+    @property
+    def entries(self) -> dict[int, tuple[dict, list[float], float]]:
+        if self._entries is None:
+            self._entries = _entries_of(self.columns, self.key_kind == "state-reward")
+        return self._entries
+
+    @entries.setter
+    def entries(self, value) -> None:
+        self._entries = value
 
     def key(self, next_state, reward, terminated):
         if self.key_kind == "model":
@@ -53,11 +67,13 @@ class OutcomeTable:
     def from_counts(cls, counts, n_actions: int, reward: bool, *, pool_equal: bool = False,
                     alpha: float = 1.0, beta: float = 1.0) -> "OutcomeTable":
         table = cls(counts.n_combinations, n_actions, "state-reward" if reward else "state")
+        if not pool_equal:
+            table.columns, table.entries = _columns(counts, n_actions, reward), None
+            return table
         # sorted: the same table whether the counts were just recorded or loaded from a file
         for (c, s, a, s2, r, t), n in sorted(counts.counts.items()):
             table.add(c, s * n_actions + a, table.key(s2, r, t), float(n))
-        if pool_equal:
-            table.merge_equal(alpha, beta)
+        table.merge_equal(alpha, beta)
         return table.freeze()
 
     def merge_equal(self, alpha: float, beta: float) -> None:
@@ -142,3 +158,51 @@ class OutcomeTable:
             end[:, ~keep] = 0.0
         for s, a in zip(*np.nonzero(end > 1e-12)):
             self.add(column, int(s) * n_a + int(a), (-1, True), strength * float(end[s, a]))
+
+
+def _columns(counts, n_actions: int, reward: bool) -> dict:
+    """The frozen table of ``from_counts`` without ``pool_equal``, computed with numpy: per
+    column (an outcome at an ``(s, a)``, in the order ``entries`` lists them: the ``(s,
+    a)`` as first seen in sorted counts, then their outcomes as first seen) ``sa``, ``s2``,
+    ``r``, ``t``, ``first`` (its first row), ``per_c`` ``(columns, 2**k)`` and ``pooled``;
+    per ``(s, a)`` ``totals`` ``(sa, 2**k)`` and ``sa_pooled``. Sums of whole numbers:
+    exact in any order, the loop's ``add`` sums."""
+    keys, rewards, n = counts.sorted_arrays()
+    n_comb, rows = counts.n_combinations, np.arange(len(keys))
+    sa = keys[:, 1] * n_actions + keys[:, 2]
+    r = rewards if reward else np.zeros(len(keys))
+    order = np.lexsort((keys[:, 4], r, keys[:, 3], sa))  # one column's rows together
+    o_sa, o_s2, o_r, o_t = sa[order], keys[order, 3], r[order], keys[order, 4]
+    new = np.ones(len(order), bool)
+    new[1:] = (o_sa[1:] != o_sa[:-1]) | (o_s2[1:] != o_s2[:-1]) | (o_r[1:] != o_r[:-1]) | \
+        (o_t[1:] != o_t[:-1])
+    col_of = np.empty(len(order), np.int64)
+    col_of[order] = np.cumsum(new) - 1
+    first = np.full(int(new.sum()), len(keys), np.int64)
+    np.minimum.at(first, col_of, rows)
+    per_c = np.zeros((len(first), n_comb))
+    np.add.at(per_c, (col_of, keys[:, 0]), n.astype(np.float64))
+    sa_first = np.full(int(sa.max(initial=0)) + 1, len(keys), np.int64)
+    np.minimum.at(sa_first, sa, rows)
+    walk = np.lexsort((first, sa_first[sa[first]]))  # entries, then columns, as first seen
+    first, per_c = first[walk], per_c[walk]
+    totals = np.zeros((len(sa_first), n_comb))
+    np.add.at(totals, (sa, keys[:, 0]), n.astype(np.float64))
+    return {"sa": sa[first], "s2": keys[first, 3], "r": rewards[first], "t": keys[first, 4],
+            "first": first, "per_c": per_c, "pooled": per_c.sum(axis=1), "totals": totals,
+            "sa_pooled": totals.sum(axis=1)}
+
+
+def _entries_of(columns: dict, reward: bool) -> dict:
+    """``entries`` of the frozen table :func:`_columns` holds as arrays."""
+    entries: dict = {}
+    rows, pooled = columns["per_c"].tolist(), columns["pooled"].tolist()
+    for sa, s2, r, t, row, m in zip(columns["sa"].tolist(), columns["s2"].tolist(),
+                                    columns["r"].tolist(), columns["t"].tolist(), rows, pooled):
+        cols = entries.get(sa)
+        if cols is None:
+            cols = entries[sa] = {}
+        cols[(s2, r, bool(t)) if reward else (s2, bool(t))] = (tuple(row), m)
+    totals, sa_pooled = columns["totals"], columns["sa_pooled"]
+    return {sa: (cols, tuple(totals[sa].tolist()), float(sa_pooled[sa]))
+            for sa, cols in entries.items()}
