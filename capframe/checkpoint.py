@@ -162,10 +162,11 @@ def manifest_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data) -> None:
     """Write through a temporary file in the same folder and rename: never a half file.
-    The file is created with mode 0666 less the process's umask (as ``open`` would), and
-    the umask is never read or changed."""
+    ``data``: bytes, or an iterable of bytes written one after another (never joined). The
+    file is created with mode 0666 less the process's umask (as ``open`` would), and the
+    umask is never read or changed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
@@ -180,7 +181,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise FileExistsError(f"{path.parent}: cannot create a temporary file")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                f.write(data)
+            else:
+                for chunk in data:
+                    f.write(chunk)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

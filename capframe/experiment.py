@@ -30,8 +30,8 @@ from capframe.lockstep.compiled import available as compiled_available
 from capframe.lockstep.compiled import greedy_compiled, pretrain_compiled
 from capframe.lockstep.run import AUTO_PRETRAIN_EPISODES, choose_engine, chunks, lockstep_job
 from capframe.rundir import (CONTRIBUTIONS_HEADER, DEFAULT_BANK, ESTIMATES_HEADER,
-                             RETURNS_HEADER, PartExpectation, RunDir, csv_bytes, job_tables,
-                             merged_csv, read_part, write_part)
+                             RETURNS_HEADER, MergedCsv, PartExpectation, RunDir, csv_bytes,
+                             job_tables, read_part, write_part)
 from capframe.session import Session
 from capframe.sizing import check_size, run_size
 from capframe.trace import Trace
@@ -482,8 +482,8 @@ def _results(cfg: ExperimentConfig, rd: RunDir, bank: PolicyBank, done: dict, pl
     agents = [a for a in AGENTS if a in returns]
     parts = [rd.part(t, c) for t in range(cfg.experiment.trials)
              for c in combinations(cfg, space)]  # every one verified or just written
-    files = {f"{kind}.csv": merged_csv(header, [p.with_suffix(f".{kind}.csv") for p in parts],
-                                       agents)
+    files = {f"{kind}.csv": MergedCsv(header, [p.with_suffix(f".{kind}.csv") for p in parts],
+                                      agents)
              for kind, header in (("returns", RETURNS_HEADER), ("estimates", ESTIMATES_HEADER))}
     if cfg.experiment.record_contributions:
         order = {a: i for i, a in enumerate(AGENTS)}

@@ -207,9 +207,10 @@ class RunDir:
     def part(self, trial: int, combo: int) -> Path:
         return self.parts / f"trial{trial:04d}_c{combo:05d}"
 
-    def assemble(self, files: dict[str, bytes]) -> None:
-        """Move the final results into place together: every file is written in full
-        under a temporary name first, then each is renamed over its final name."""
+    def assemble(self, files: dict) -> None:
+        """Move the final results into place together: every file (bytes, or an iterable
+        of bytes written as it comes: :class:`MergedCsv`) is written in full under a
+        temporary name first, then each is renamed over its final name."""
         staged = []
         try:
             for name, data in files.items():
@@ -224,20 +225,38 @@ class RunDir:
                     tmp.unlink()
 
 
-def merged_csv(header, parts, agents) -> bytes:
+class MergedCsv:
     """The final CSV from the parts' own bytes (each part's rows grouped by agent, as
     :func:`write_part` writes them): header, then per agent in ``agents`` order each part's
     block of that agent, parts in the order given. The same bytes as formatting every row
-    again, without formatting them twice."""
-    blocks: dict[str, list[bytes]] = {a: [] for a in agents}
-    for path in parts:
+    again, without formatting them twice. Iterating gives them one block at a time, which
+    :meth:`RunDir.assemble` writes as they come: a run's CSV is never held whole (at k = 24
+    the estimates are 1.75 GB); ``bytes(...)`` joins them."""
+
+    def __init__(self, header, parts, agents):
+        self.header, self.parts, self.agents = header, list(parts), list(agents)
+
+    def _spans(self, path: Path) -> dict[str, tuple[int, int]]:
+        """Where each agent's block of one part starts and ends."""
         text = path.read_bytes()
-        starts = sorted((i + 1, a) for a in agents
+        starts = sorted((i + 1, a) for a in self.agents
                         if (i := text.find(b"\n" + a.encode() + b",")) >= 0)
-        for (start, agent), end in zip(starts, [s for s, _ in starts[1:]] + [len(text)]):
-            blocks[agent].append(text[start:end])
-    head = csv_bytes(header, [])
-    return head + b"".join(b for a in agents for b in blocks[a])
+        ends = [s for s, _ in starts[1:]] + [len(text)]
+        return {agent: (start, end) for (start, agent), end in zip(starts, ends)}
+
+    def __iter__(self):
+        spans = [self._spans(p) for p in self.parts]  # one part in memory at a time
+        yield csv_bytes(self.header, [])
+        for agent in self.agents:
+            for path, where in zip(self.parts, spans):
+                if agent in where:
+                    start, end = where[agent]
+                    with open(path, "rb") as f:
+                        f.seek(start)
+                        yield f.read(end - start)
+
+    def __bytes__(self) -> bytes:
+        return b"".join(self)
 
 
 class CsvRows(NamedTuple):

@@ -282,9 +282,9 @@ def test_auto_takes_lock_step_only_where_it_pays(small):
 
 
 def test_final_csvs_are_merged_from_the_parts_bytes_unchanged(tmp_path):
-    """merged_csv gives exactly what formatting every row again gives (agents in order,
+    """MergedCsv gives exactly what formatting every row again gives (agents in order,
     each part's block of each agent, an agent missing from some parts)."""
-    from capframe.rundir import RETURNS_HEADER, csv_bytes, merged_csv, write_part
+    from capframe.rundir import RETURNS_HEADER, MergedCsv, csv_bytes, write_part
 
     rng = random.Random(1)
     rows, parts = {}, []
@@ -300,7 +300,9 @@ def test_final_csvs_are_merged_from_the_parts_bytes_unchanged(tmp_path):
                 rows.setdefault(r[0], []).append(r)
     agents = ["rl", "rlc", "rlc-kexp"]
     want = csv_bytes(RETURNS_HEADER, [r for a in agents for r in rows[a]])
-    assert merged_csv(RETURNS_HEADER, parts, agents) == want
+    merged = MergedCsv(RETURNS_HEADER, parts, agents)
+    assert bytes(merged) == want
+    assert max(len(chunk) for chunk in merged) < len(want)  # written block by block
 
 
 def test_parts_are_formatted_as_the_csv_writer_would():
