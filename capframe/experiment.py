@@ -147,9 +147,9 @@ def pretrain(cfg: ExperimentConfig, workers: int | None = None, progress=None) -
             done.append(d)
             progress.advance()
     results = {combo: state for combo, state, _ in done}
-    outcomes = OutcomeCounts(n)
-    for combo, _, counts in sorted(done, key=lambda d: n if d[0] is None else d[0]):
-        outcomes.merge(counts)  # what every simulated person did, whichever policy acted
+    # what every simulated person did, whichever policy acted
+    outcomes = OutcomeCounts.merged(n, [counts for _, _, counts in sorted(
+        done, key=lambda d: n if d[0] is None else d[0])])
 
     def learner_from(state):
         lr = make_learner(cfg, probe)

@@ -33,8 +33,62 @@ class OutcomeCounts:
         if n_combinations < 1:
             raise ValueError(f"need at least one combination, got {n_combinations}")
         self.n_combinations = int(n_combinations)
-        self.counts: dict[tuple, int] = {}
+        self._counts: dict[tuple, int] | None = {}
+        self._rows: tuple | None = None  # (keys, rewards, counts) not yet in the dict
         self._sorted: tuple | None = None  # (dict, len, total, arrays) of sorted_arrays()
+
+    @property
+    def counts(self) -> dict[tuple, int]:
+        """``(c, s, a, s', r, terminated) -> n`` (built when first read where the counts
+        came as rows: :meth:`from_rows`, :meth:`merged`, :meth:`from_arrays`)."""
+        if self._counts is None:
+            keys, rewards, n = self._rows
+            self._counts = {(c, s, a, s2, r, bool(t)): k for (c, s, a, s2, t), r, k in
+                            zip(keys.tolist(), rewards.tolist(), n.tolist())}
+            self._rows = None
+            if self._sorted is not None and self._sorted[0] is None:
+                self._sorted = (self._counts, *self._sorted[1:])
+        return self._counts
+
+    @counts.setter
+    def counts(self, value: dict[tuple, int]) -> None:
+        self._counts, self._rows, self._sorted = value, None, None
+
+    @classmethod
+    def from_rows(cls, n_combinations: int, keys, rewards, counts, *, is_sorted=False
+                  ) -> "OutcomeCounts":
+        """Counts given as rows of distinct keys (``keys (n, 5)``: c, s, a, s', terminated;
+        ``rewards``; ``counts``), the dict in their order; ``is_sorted``: in the order of
+        :meth:`sorted_arrays` already."""
+        out = cls(n_combinations)
+        out._counts, out._rows = None, (keys, rewards, counts)
+        if is_sorted:
+            out._sorted = (None, len(keys), int(counts.sum()), out._rows)
+        return out
+
+    @classmethod
+    def merged(cls, n_combinations: int, parts) -> "OutcomeCounts":
+        """``parts`` merged in order (as :meth:`merge` one after the other); with numpy
+        where every part is still rows (compiled pre-training's), into sorted rows."""
+        parts = list(parts)
+        if not parts or any(p._counts is not None for p in parts):
+            out = cls(n_combinations)
+            for p in parts:
+                out.merge(p)
+            return out
+        if any(p.n_combinations != n_combinations for p in parts):
+            raise ValueError("cannot merge counts over other numbers of combinations")
+        keys = np.concatenate([p._rows[0] for p in parts]).reshape(-1, 5)
+        rewards = np.concatenate([p._rows[1] for p in parts])
+        n = np.concatenate([p._rows[2] for p in parts])
+        order = np.lexsort((keys[:, 4], rewards, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0]))
+        keys, rewards, n = keys[order], rewards[order], n[order]
+        first = np.ones(len(keys), bool)  # a new key; stable: the first part's reward kept
+        first[1:] = (keys[1:] != keys[:-1]).any(axis=1) | (rewards[1:] != rewards[:-1])
+        starts = np.flatnonzero(first)
+        summed = np.add.reduceat(n, starts) if len(n) else n
+        return cls.from_rows(n_combinations, np.ascontiguousarray(keys[starts]),
+                             rewards[starts], summed.astype(np.int64), is_sorted=True)
 
     def record(self, combination: int, state: int, action: int, next_state: int,
                reward: float, terminated: bool) -> None:
@@ -54,17 +108,19 @@ class OutcomeCounts:
 
     @property
     def total(self) -> int:
-        return sum(self.counts.values())
+        return int(self._rows[2].sum()) if self._counts is None else sum(self.counts.values())
 
     def __len__(self) -> int:
-        return len(self.counts)
+        return len(self._rows[0]) if self._counts is None else len(self.counts)
 
     def sorted_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(keys (n, 5) int64: c, s, a, s', terminated; rewards; counts)`` in the order of
         ``sorted(counts.items())`` (by c, s, a, s', reward, terminated), kept until the
         counts change (``record``, ``merge``, or a dict of another size or total)."""
-        c = self.counts
         held = self._sorted
+        if held is not None and self._counts is None:
+            return held[3]
+        c = self.counts
         if held is not None and held[0] is c and held[1] == len(c):
             if held[2] == sum(c.values()):
                 return held[3]
@@ -131,15 +187,18 @@ class OutcomeCounts:
             raise CheckpointError(f"{where}: outcome counts must be positive, with "
                                   "non-negative state and action indices, finite rewards and "
                                   "terminated flags 0 or 1")
+        keys = np.ascontiguousarray(keys, np.int64)
+        rewards, counts = rewards.astype(np.float64), counts.astype(np.int64)
+        order = np.lexsort((keys[:, 4], rewards, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0]))
+        ordered = (order == np.arange(len(keys))).all()
+        distinct = ordered and not ((keys[1:] == keys[:-1]).all(axis=1) &
+                                    (rewards[1:] == rewards[:-1])).any()
+        if distinct:  # as written: the dict when first read, sorted_arrays() at no cost
+            return cls.from_rows(n_comb, keys, rewards, counts, is_sorted=True)
         out = cls(n_comb)
         out.counts = {(int(c), int(s), int(a), int(s2), float(r), bool(t)): int(n)
                       for (c, s, a, s2, t), r, n in zip(keys.tolist(), rewards.tolist(),
                                                         counts.tolist())}
-        order = np.lexsort((keys[:, 4], rewards, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0]))
-        if len(out.counts) == len(keys) and (order == np.arange(len(keys))).all():
-            arrays = (np.ascontiguousarray(keys, np.int64), rewards.astype(np.float64),
-                      counts.astype(np.int64))  # as written: sorted_arrays() at no cost
-            out._sorted = (out.counts, len(keys), int(counts.sum()), arrays)
         return out
 
 

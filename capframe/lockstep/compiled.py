@@ -228,11 +228,9 @@ def pretrain_compiled(cfg, jobs, make_task, make_learner, threads: int = 1) -> l
                         threads)
     out = []
     for i, (combo, learner, args, _, _) in enumerate(todo):
-        keys, rewards, n_seen = found[i]
-        counts = OutcomeCounts(n)
-        counts.counts = {(c, s, a, s2, r, bool(t)): k for (c, s, a, s2, t), r, k in
-                         zip(keys.tolist(), rewards.tolist(), n_seen.tolist())}
-        out.append((combo, {"q": args[6], "visits": args[7]}, counts))
+        keys, rewards, n_seen = found[i]  # in the order first seen, as the loop's dict
+        out.append((combo, {"q": args[6], "visits": args[7]},
+                    OutcomeCounts.from_rows(n, keys, rewards, n_seen)))
     return out
 
 

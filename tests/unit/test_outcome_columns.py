@@ -80,3 +80,25 @@ def test_the_lock_step_arrays_and_informativeness_from_columns():
     assert fast.n_codes == slow.n_codes
     assert np.array_equal(fast.informativeness_table(), slow.informativeness_table())
     assert fast.informativeness_table().max() > 0.0
+
+
+def test_counts_merged_from_rows_are_the_dicts_merged(bank):
+    _, b = bank
+    items = list(b.outcomes.counts.items())
+    rng = np.random.default_rng(4)
+    parts = []
+    for lo, hi in ((0, len(items) // 2), (len(items) // 3, len(items))):  # overlapping keys
+        chosen = items[lo:hi]
+        keys = np.array([(c, s, a, s2, int(t)) for (c, s, a, s2, _, t), _ in chosen], np.int64)
+        rewards = np.array([k[4] for k, _ in chosen])
+        n = rng.integers(1, 9, len(chosen))
+        parts.append(OutcomeCounts.from_rows(b.outcomes.n_combinations, keys, rewards, n))
+    by_dict = OutcomeCounts(b.outcomes.n_combinations)
+    for p in parts:
+        by_dict.merge(OutcomeCounts.from_rows(p.n_combinations, *p._rows))
+    merged = OutcomeCounts.merged(b.outcomes.n_combinations, parts)
+    assert (len(merged), merged.total) == (len(by_dict), by_dict.total)
+    assert all(np.array_equal(x, y) for x, y in zip(merged.sorted_arrays(),
+                                                     by_dict.sorted_arrays()))
+    assert merged.counts == by_dict.counts
+    assert list(parts[0].counts) == [k for k, _ in items[:len(items) // 2]]  # rows' order
