@@ -66,7 +66,7 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
             horizon = min(int(r.steps[-1]) for r in runs) if runs else 0
             if max_step is not None:
                 horizon = min(horizon, max_step)
-            steps, means = _thin(*_mean_by_step(runs, horizon, space.k))
+            steps, means = _mean_by_step(runs, horizon, space.k)
             for j, name in enumerate(space.names):
                 ax.plot(steps, means[:, j], label=f"P({name})")
             ax.set_xscale("symlog", linthresh=100)  # early steps readable, whole run shown
@@ -81,19 +81,20 @@ def plot_estimates(out: Path, space, combos, threshold: float, max_step: int | N
 
 
 def _mean_by_step(runs, horizon: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The recorded steps up to ``horizon`` and, per step, the mean of each marginal over
-    the runs (:class:`~capframe.trace.Trace`) that recorded it: ``(steps, (len(steps), k)
-    means)``."""
-    kept = [(r.steps <= horizon) for r in runs]
-    if not any(m.any() for m in kept):
+    """The mean estimate of ``runs`` (:class:`~capframe.trace.Trace`, each starting at step
+    0) over the evidence steps up to ``horizon``: ``(steps, (len(steps), k) means)``. At
+    each step every run counts with its latest estimate at or before it (records fall at
+    different steps in different runs), so each point averages all runs. The steps are
+    those any run recorded, every one up to 100 and at most :data:`MAX_LINE_POINTS` in all
+    (log-spaced above 100; the symlog axis shows no more)."""
+    runs = [r for r in runs if len(r) and r.steps[0] <= horizon]
+    if not runs:
         return np.zeros(0, int), np.zeros((0, k))
-    at = np.concatenate([r.steps[m] for r, m in zip(runs, kept)])
-    marg = np.concatenate([r.marginals[m] for r, m in zip(runs, kept)])
-    steps, inverse = np.unique(at, return_inverse=True)
-    counts = np.bincount(inverse, minlength=len(steps))
-    sums = np.stack([np.bincount(inverse, weights=marg[:, j], minlength=len(steps))
-                     for j in range(k)], axis=1)
-    return steps.astype(int), sums / counts[:, None]
+    steps = _thin(np.unique(np.concatenate([r.steps[r.steps <= horizon] for r in runs])))
+    total = np.zeros((len(steps), k))
+    for r in runs:
+        total += r.marginals[np.searchsorted(r.steps, steps, side="right") - 1]
+    return steps.astype(int), total / len(runs)
 
 
 MAX_LINE_POINTS = 2000
@@ -101,14 +102,15 @@ MAX_LINE_POINTS = 2000
 symlog axis shows no more; a navigation run records ~12,000 steps per line)."""
 
 
-def _thin(steps: np.ndarray, means: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _thin(steps: np.ndarray) -> np.ndarray:
+    """``steps`` (increasing), every one up to 100 and log-spaced ones beyond, at most
+    about :data:`MAX_LINE_POINTS`."""
     if len(steps) <= MAX_LINE_POINTS:
-        return steps, means
+        return steps
     head = np.flatnonzero(steps <= 100)
     grid = np.geomspace(max(steps[0], 100), steps[-1], MAX_LINE_POINTS - len(head))
     tail = np.searchsorted(steps, grid).clip(0, len(steps) - 1)
-    keep = np.unique(np.concatenate([head, tail, [len(steps) - 1]]))
-    return steps[keep], means[keep]
+    return steps[np.unique(np.concatenate([head, tail, [len(steps) - 1]]))]
 
 
 MAX_PLOTTED_PERSONS = 16
