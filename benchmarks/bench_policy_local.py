@@ -94,7 +94,8 @@ def conditioned(k: int):
         "seed": 3, "task": {"name": "errands", "n_capabilities": k},
         "learner": {"name": "dqn-conditioned", "hidden": [64, 64], "learning_starts": 40},
         "pretrain": {"episodes": 1, "random_episodes": 30},
-        "capability_model": {"name": "factored"}, "experiment": {"persons": 2}})
+        "capability_model": {"name": "factored"}, "evidence": [{"name": "outcome"}],
+        "experiment": {"persons": 2}})
     return make_task(cfg), pretrain(cfg, workers=1)
 
 

@@ -2,9 +2,9 @@
 
 The dense policy evidence scores every combination's policy, ``L[c]`` for all ``2**k``
 ``c``. The local form scores ``k + 1`` of them: a reference combination ``r`` and its ``k``
-one-capability flips ``r ^ (1 << j)``, and gives ``k`` factors, factor ``j`` over scope
+one-capability flips ``r ^ (1 << j)``, and gives up to ``k`` factors, factor ``j`` over scope
 ``(j,)`` with table ``[L(r, c_j = 0) - L(r), L(r, c_j = 1) - L(r)]`` (one entry is 0: ``r``
-itself). Their joint is the coordinate-wise (pseudo-likelihood) expansion around ``r``:
+itself; a flip that changes nothing gives no factor). Their joint is the coordinate-wise (pseudo-likelihood) expansion around ``r``:
 
     L(c) ~ L(r) + sum_j [L(r with c_j) - L(r)]
 
