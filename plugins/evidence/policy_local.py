@@ -20,6 +20,10 @@ an approximation. The reference (``around``):
   bank, ``dqn-conditioned``), ``all-present`` with a designed bank, whose answer for a
   combination it holds no policy of is the nearest one's (often not a flip's own).
 
+With ``variant = "masked-combination"`` a combination is scored as ``c & E``; where the mask
+is the estimate's, ``map`` and ``all-present`` then score the same combinations, and with a
+designed bank those may be stand-ins (the nearest policy) either way (docs/scaling.md).
+
 The values come from ``bank.values_of(combinations, observations)``: the policies' tables
 (tabular), or one forward pass of ``Q(s, c)`` for ``dqn-conditioned``. Everything else
 (``repeats``, ``variant``, ``likelihood``, ``temperature``, ``mixture``, the fusion
