@@ -11,6 +11,7 @@ the state index, each over the 4**9 codes, then the bits of color and swap.
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import numpy as np
@@ -27,11 +28,8 @@ _PAIRS = np.array(m.PAIRS, dtype=np.int64)
 
 def compiled(task):
     """``task``'s compiled path (what :mod:`capframe.lockstep.compiled` needs)."""
-    phi, warm, index, _, _ = m.tables()
     names = task.capability_space.names
-    ints = np.concatenate([np.array(phi, np.int64), np.array(warm, np.int64),
-                           np.array(index, np.int64),
-                           np.array([names.index("color"), names.index("swap")], np.int64)])
+    ints = _ints(tuple(names))
     p = task.params
     floats = np.array([p.max_steps, p.place_reward, p.swap_reward, p.ask_reward,
                        p.no_change_penalty, p.goal_reward, p.improve_p], dtype=np.float64)
@@ -48,6 +46,17 @@ def compiled(task):
 
     return SimpleNamespace(reset=reset, step=step, ints=ints, floats=floats,
                            max_steps=p.max_steps, initial_state=initial_state)
+
+
+@functools.lru_cache(maxsize=4)
+def _ints(names: tuple) -> np.ndarray:
+    """The lookup tables as one array, built once: every person's task shares it (the
+    kernels only read it)."""
+    phi, warm, index, _, _ = m.tables()
+    ints = np.concatenate([np.array(phi, np.int64), np.array(warm, np.int64),
+                           np.array(index, np.int64),
+                           np.array([names.index("color"), names.index("swap")], np.int64)])
+    return ints
 
 
 @njit(cache=True)
