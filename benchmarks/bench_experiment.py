@@ -8,7 +8,8 @@ before and after; then the median per tree and its ratio to the first tree's. Wi
 more trees it checks that ``returns.csv`` and ``bank.npz`` are byte-identical across them.
 
 A tree is a checkout of capframe (e.g. ``git worktree add /tmp/base <commit>``): it is put
-first on ``PYTHONPATH`` (with ``capframe_plugins`` linked to its ``plugins/`` when missing),
+first on ``PYTHONPATH`` (with ``capframe_plugins`` linked to its ``plugins/`` when missing;
+this checkout runs as installed),
 so that the installed environment runs that tree's code. Numba caches compiled kernels per
 tree: run once to warm a new tree's cache before timing it.
 
@@ -23,6 +24,7 @@ import filecmp
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -38,20 +40,23 @@ def _load() -> str:
 
 
 def _env(tree: Path) -> dict:
+    env = dict(os.environ)
+    if tree == ROOT:  # the installed checkout: as it is
+        return env
     link = tree / "capframe_plugins"
     if not link.exists():
         link.symlink_to(tree / "plugins")
-    env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
 
 
 def _run(tree: Path, config: str, out: Path, workers: int) -> dict:
+    shutil.rmtree(out, ignore_errors=True)  # a fresh run every time
     before = _load()
     used = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "capframe.cli", "run", config, "--out", str(out),
-                    "--workers", str(workers), "--quiet", "--force"], env=_env(tree),
+                    "--workers", str(workers), "--quiet"], env=_env(tree),
                    check=True, capture_output=True, cwd=tree)
     wall = time.perf_counter() - t0
     now = resource.getrusage(resource.RUSAGE_CHILDREN)
