@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from capframe.errors import ConfigError
 from capframe.rundir import job_tables, write_part
-from capframe.workers import uninterrupted
+from capframe.workers import map_jobs, uninterrupted
 
 AUTO_RUNS = 96
 """``engine = "auto"`` takes a lock-step engine from this many runs (trials x persons x
@@ -169,12 +169,22 @@ def lockstep_job(chunk, worker: dict, kind: str = "lockstep", threads: int = 1):
         results = run_compiled(cfg, bank, todo, ex.make_person, ex.make_session, threads)
     else:
         results = run_lockstep(cfg, bank, todo, ex.make_person, ex.make_session)
-    out = []
-    for trial, combo, part in chunk:
-        res = results[(trial, combo)]
-        tables = job_tables(res, trial, bank.space.combination_name(combo), bank.space.names)
+    space = bank.space
+    parts = [(trial, combo, part, space.combination_name(combo), results[(trial, combo)])
+             for trial, combo, part in chunk]
+    # formatting the CSVs is Python's repr of every float: on threads > 1 processes
+    groups = [parts[i::threads] for i in range(threads)] if threads > 1 else [parts]
+    for _ in map_jobs(_write_parts, [(worker["ident"], space.names, g) for g in groups if g],
+                      threads):
+        pass
+    return [(trial, combo, res, None) for trial, combo, _, _, res in parts]
+
+
+def _write_parts(job) -> None:
+    """Format and write the parts of finished jobs: ``(ident, capability names, [(trial,
+    combo, part path, combination name, results)])``."""
+    ident, names, parts = job
+    for trial, combo, part, cname, res in parts:
+        tables = job_tables(res, trial, cname, names)
         with uninterrupted():
-            write_part(part, {**worker["ident"], "trial": trial, "combination": combo},
-                       tables)
-        out.append((trial, combo, res, None))
-    return out
+            write_part(part, {**ident, "trial": trial, "combination": combo}, tables)
