@@ -106,7 +106,7 @@ def trace(cfg, bank, capability: str, trials: int, *, frozen=False, init_bank=No
                                                                      agents=(agent,)))
                     _returns, est = run_job(one, bank, trial, combo)[agent]
                     out.append({"combination": combo, "trial": trial, "agent": agent,
-                                "estimates": est, "batches": current["batches"],
+                                "estimates": list(est), "batches": current["batches"],
                                 "steps": current["steps"], "advice": current["advice"],
                                 "learned": None if current["steps0"] is None else
                                 current["learner"].steps - current["steps0"]})
