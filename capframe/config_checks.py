@@ -75,7 +75,7 @@ def scale_problems(probe, task_name: str, model, evidence, experiment, pretrain,
     for i, c in enumerate(evidence):
         if not c.enabled:
             continue
-        if factored and k > DENSE_LIMIT and not (isinstance(c.spec.factory, type) and gives_factors(c.spec.factory) and getattr(c.params, "gives_factors", True)):
+        if factored and k > DENSE_LIMIT and not _source_gives_factors(c):
             problems.append(f"evidence[{i}] ({c.name}): scores all 2**{k} combinations; the "
                             f"factored model takes such a source up to k = {DENSE_LIMIT}. "
                             "Use sources that give factors over C(a), such as \"outcome\"")
@@ -96,6 +96,15 @@ def scale_problems(probe, task_name: str, model, evidence, experiment, pretrain,
                         "\"designed\" (or \"auto\")")
     problems.extend(_person_problems(experiment, space))
     return problems
+
+
+def _source_gives_factors(evidence) -> bool:
+    """Whether a config's ``[[evidence]]`` entry gives factors: its class has
+    ``log_likelihood_factors`` and its parameters do not turn them off (the policy
+    source's ``gives_factors``, true with ``combinations = "local"``)."""
+    factory = evidence.spec.factory
+    return isinstance(factory, type) and gives_factors(factory) and \
+        getattr(evidence.params, "gives_factors", True)
 
 
 def needs_every_policy(evidence) -> bool:

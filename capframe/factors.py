@@ -63,8 +63,8 @@ def check_factors(factors, k: int, source: str, step: int = 0) -> list[Factor]:
     """``factors`` as a list of ``(scope, float64 table)``, checked: each scope distinct
     increasing capability indices in ``0..k - 1`` (a tuple or list of Python or numpy
     integers), each table ``2**len(scope)`` values, finite or ``-inf``; a factor with an
-    empty scope is a constant and is dropped (refused if it is ``-inf``). Raises :class:`EvidenceError` naming the source, the step and what
-    is wrong."""
+    empty scope is a constant and is dropped (refused if it is ``-inf``). Raises
+    :class:`EvidenceError` naming the source, the step and what is wrong."""
     where = f"evidence source {source!r} at step {step}"
     if isinstance(factors, np.ndarray) or not isinstance(factors, (list, tuple)):
         raise EvidenceError(f"{where}: log_likelihood_factors must return a list of "
